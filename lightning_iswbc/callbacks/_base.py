@@ -1,0 +1,227 @@
+"""Machinery shared by the weighting callbacks (ISW-BC, DemoDICE, DWBC).
+
+A weighting callback owns an expert data source and the union, puts a gradient-free
+``weight`` into each union batch (or pushes weights to an :class:`ImportanceWeightedSampler`),
+and logs weight metrics every epoch. Subclasses supply the weighting rule; this class keeps
+everything that must be the same for all of them: expert batches, DDP, metrics, resume.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any, Literal
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback
+from torch import Tensor
+from torch.utils.data import Dataset
+from torchmetrics.functional.classification import binary_auroc
+from typing_extensions import override
+
+from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch
+from lightning_iswbc.functional.weights import effective_sample_size
+from lightning_iswbc.sampler import ImportanceWeightedSampler
+
+__all__ = ["WeightingCallback"]
+
+ApplyMode = Literal["loss", "sampler"]
+
+
+class WeightingCallback(Callback):
+    """Base class: expert source, union, batch weights, sampler updates, metrics, DDP.
+
+    Args:
+        expert: trusted samples (a dict of tensors or a map-style dataset of dicts).
+        union: the union dataset the learner trains on (from :func:`make_union`).
+        batch_size: expert (and union) samples per weighting-network step.
+        sampler: when given, weights are applied by resampling: the callback pushes the
+            union weights to this sampler and every batch gets weight 1. Otherwise they
+            are applied by loss weighting (``batch["weight"]``).
+        seed: seed of the callback's own draws (expert batches, penalties, init).
+        name: tells two instances of the same callback apart in checkpoints.
+    """
+
+    def __init__(
+        self,
+        expert: Dataset[Any] | Mapping[str, Tensor],
+        union: UnionDataset,
+        *,
+        batch_size: int = 256,
+        sampler: ImportanceWeightedSampler | None = None,
+        seed: int = 0,
+        name: str = "",
+    ) -> None:
+        if not isinstance(union, UnionDataset):
+            raise TypeError(
+                f"`union` should be a UnionDataset built by make_union(expert, supplementary), got {type(union).__name__}"
+            )
+        self.expert = TensorDictDataset(expert) if isinstance(expert, Mapping) else expert
+        if len(self.expert) == 0:  # type: ignore[arg-type]
+            raise ValueError("the expert dataset is empty: ISW-BC needs at least one trusted sample")
+        if batch_size < 1:
+            raise ValueError(f"`batch_size` should be >= 1, got {batch_size}")
+        if sampler is not None and len(sampler.weights) != len(union):
+            raise ValueError(
+                f"the sampler has {len(sampler.weights)} weights but the union has {len(union)} samples; "
+                "build it as ImportanceWeightedSampler(torch.ones(len(union)), num_samples=...)"
+            )
+        self.union = union
+        self.batch_size = batch_size
+        self.sampler = sampler
+        self.seed = seed
+        self.name = name
+        self._weights: Tensor | None = None  # [len(union)] on the root device, or None
+        self._device = torch.device("cpu")
+        self._world_size = 1
+        self._rank = 0
+
+    @property
+    def state_key(self) -> str:
+        return self._generate_state_key(name=self.name)
+
+    @property
+    def apply(self) -> ApplyMode:
+        """How weights reach the learner: ``"sampler"`` (resampling) or ``"loss"``."""
+        return "sampler" if self.sampler is not None else "loss"
+
+    @property
+    def weights(self) -> Tensor | None:
+        """The current weight of every union sample (CPU, float), or ``None`` before any."""
+        return None if self._weights is None else self._weights.detach().cpu()
+
+    # ----------------------------------------------------------------- Lightning hooks
+    @override
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self._device = trainer.strategy.root_device
+        self._world_size = trainer.world_size
+        self._rank = trainer.global_rank
+
+    @override
+    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
+        index = self._check_batch(batch)
+        w = self._batch_weights(trainer, pl_module, batch, index)
+        if self.apply == "sampler":
+            # Resampling already applied the weights; a loss weight too would square them.
+            w = torch.ones_like(w)
+        batch["weight"] = w.detach()
+
+    @override
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._on_epoch_end(trainer, pl_module)
+        if self._weights is not None:
+            pl_module.log_dict(self.weight_metrics(), on_step=False, on_epoch=True, batch_size=1)
+
+    # ----------------------------------------------------------------- subclass hooks
+    def _batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def _on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """Refresh weights between epochs if the rule needs it (default: nothing)."""
+
+    # ----------------------------------------------------------------- shared pieces
+    def _check_batch(self, batch: Any) -> Tensor:
+        if not isinstance(batch, dict):
+            raise TypeError(
+                f"{type(self).__name__} needs dict batches (e.g. from make_union), got {type(batch).__name__}"
+            )
+        if "index" not in batch:
+            raise KeyError(
+                f"{type(self).__name__} needs union batches that carry `index` (each sample's position in "
+                "the union); build the training data with make_union(expert, supplementary)"
+            )
+        index = torch.as_tensor(batch["index"]).reshape(-1)
+        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= len(self.union)):
+            raise IndexError(
+                f"batch `index` values should lie in [0, {len(self.union)}) (the union passed to the "
+                f"callback), got [{int(index.min())}, {int(index.max())}]: is the loader reading another dataset?"
+            )
+        return index
+
+    def _step_generator(self, *tags: int) -> torch.Generator:
+        """A generator that is a pure function of (seed, rank, tags): resume needs no RNG state."""
+        state = np.random.SeedSequence([self.seed, self._rank, *tags]).generate_state(2, dtype=np.uint32)
+        return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
+    def _draw(self, dataset: Dataset[Any], n: int, g: torch.Generator) -> dict[str, Any]:
+        idx = torch.randint(len(dataset), (n,), generator=g)  # type: ignore[arg-type]
+        return self._to_device(fetch_batch(dataset, idx))
+
+    def _to_device(self, batch: dict[str, Any]) -> dict[str, Any]:
+        return {k: v.to(self._device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+    def _all_reduce_grads(self, params: Iterable[torch.nn.Parameter]) -> None:
+        """Average gradients across DDP ranks so every rank's network stays identical."""
+        if self._world_size == 1:
+            return
+        grads = [p.grad for p in params if p.grad is not None]
+        flat = torch.cat([g.flatten() for g in grads])
+        torch.distributed.all_reduce(flat)
+        flat /= self._world_size
+        offset = 0
+        for g in grads:
+            g.copy_(flat[offset : offset + g.numel()].view_as(g))
+            offset += g.numel()
+
+    def _over_union(self, fn: Callable[[dict[str, Any]], Tensor], chunk: int) -> Tensor:
+        """``fn`` on every union sample in batches; under DDP each rank does a contiguous
+        shard and the shards are all-gathered, so every rank ends with the same tensor."""
+        n = len(self.union)
+        per_rank = -(-n // self._world_size)
+        start, stop = self._rank * per_rank, min(n, (self._rank + 1) * per_rank)
+        parts = [torch.empty(0, device=self._device)]
+        with torch.no_grad():
+            for lo in range(start, stop, chunk):
+                idx = torch.arange(lo, min(stop, lo + chunk))
+                parts.append(fn(self._to_device(fetch_batch(self.union, idx))).float().reshape(-1))
+        mine = torch.cat(parts)
+        if self._world_size == 1:
+            return mine
+        padded = torch.zeros(per_rank, device=self._device)
+        padded[: len(mine)] = mine
+        gathered = [torch.empty_like(padded) for _ in range(self._world_size)]
+        torch.distributed.all_gather(gathered, padded)
+        return torch.cat(gathered)[:n]
+
+    def _set_union_weights(self, w: Tensor) -> None:
+        self._weights = w.detach().to(self._device)
+        if self.sampler is not None:
+            self.sampler.set_weights(self._weights.cpu())
+
+    def weight_metrics(self) -> dict[str, float]:
+        """Metrics of the current union weights (``weights/...``); empty before any weights.
+
+        ``weights/ess`` is Kish's effective sample size as a fraction of the union size;
+        ``weights/auc_expert_vs_supplementary`` is how well the weights rank expert above
+        supplementary samples; with known corruption, ``weights/auc_clean_vs_corrupted`` is
+        how well they rank clean supplementary samples above corrupted ones.
+        """
+        if self._weights is None:
+            return {}
+        w = self._weights.detach().float().cpu()
+        is_e = self.union.is_expert
+        out = {
+            "weights/ess": float(effective_sample_size(w)) / len(w),
+            "weights/mean_expert": float(w[is_e].mean()),
+            "weights/max": float(w.max()),
+            "weights/frac_zero": float((w == 0).float().mean()),
+        }
+        if (~is_e).any():
+            out["weights/mean_supplementary"] = float(w[~is_e].mean())
+            out["weights/auc_expert_vs_supplementary"] = float(binary_auroc(w, is_e.long()))
+        bad = self.union.is_corrupted
+        if bad is not None:
+            supp = ~is_e
+            if bad[supp].any() and (~bad[supp]).any():
+                out["weights/mean_clean"] = float(w[supp & ~bad].mean())
+                out["weights/mean_corrupted"] = float(w[bad].mean())
+                out["weights/auc_clean_vs_corrupted"] = float(binary_auroc(w[supp], (~bad[supp]).long()))
+        return out
+
+    def _base_state(self) -> dict[str, Any]:
+        return {"weights": self.weights}
+
+    def _load_base_state(self, state: dict[str, Any]) -> None:
+        if state.get("weights") is not None:
+            self._set_union_weights(state["weights"])

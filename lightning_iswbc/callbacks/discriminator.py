@@ -1,0 +1,339 @@
+"""``DiscriminatorCallback``: ISW-BC's importance weights for any LightningModule."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import lightning.pytorch as pl
+import torch
+from lightning.pytorch.utilities import rank_zero_info
+from torch import Tensor
+from torch.utils.data import Dataset
+from typing_extensions import override
+
+from lightning_iswbc.callbacks._base import WeightingCallback
+from lightning_iswbc.data import UnionDataset
+from lightning_iswbc.discriminator import Discriminator, TargetEmbedding, make_target_embedding
+from lightning_iswbc.functional.losses import (
+    discriminator_accuracy,
+    discriminator_loss,
+    gradient_penalty_interpolates,
+    gradient_penalty_points,
+)
+from lightning_iswbc.functional.weights import _check_clip, importance_weights
+from lightning_iswbc.module import HasFeatures, require_method
+from lightning_iswbc.sampler import ImportanceWeightedSampler
+
+__all__ = ["DiscriminatorCallback"]
+
+Schedule = Literal["pretrain", "joint", "refresh"]
+Penalty = Literal["interpolates", "points"]
+
+
+class DiscriminatorCallback(WeightingCallback):
+    """Trains a discriminator ``c(x, y)`` (expert = 1, union = 0) and weights every union
+    sample by ``w = c / (1 - c) = exp(logit)``, the importance ratio ``d_E / d_U`` of ISW-BC.
+
+    The learner only has to reduce its per-sample loss with the batch's ``weight``
+    (:func:`~lightning_iswbc.weighted_mean`); training data must come from
+    :func:`~lightning_iswbc.make_union`, whose batches carry ``index``.
+
+    Schedules:
+        - ``"pretrain"``: fit the discriminator for ``pretrain_steps`` first, freeze it,
+          compute every union weight once (the DomainNet protocol; the cheapest).
+        - ``"joint"``: one discriminator step per training step on a fresh expert batch
+          and the current union batch; the batch is weighted by the pre-update
+          discriminator (the published MuJoCo/Atari protocol). Union weights are
+          recomputed in full at each epoch end, for the metrics and the sampler.
+        - ``"refresh"``: as ``"pretrain"``, then every ``refresh_every_n_epochs`` epochs
+          fit ``refresh_steps`` more steps and recompute every weight.
+
+    Args:
+        expert: trusted samples (dict of tensors or map-style dataset of dicts).
+        union: the union the learner trains on, from ``make_union``.
+        input_key: batch key of the input ``x`` (state, image, features).
+        target_key: batch key of the target ``y`` (action, label).
+        target_embedding: ``"identity"`` (continuous actions), ``"onehot"``,
+            ``"random_projection"``, or a :class:`TargetEmbedding` module.
+        num_classes: labels/actions for the one-hot embeddings (default: inferred as
+            1 + the largest target in the union).
+        embedding_dim: dimension of the random projection (default 512).
+        hidden_sizes: discriminator head widths; ``()`` is a single linear layer.
+        discriminator: a ready :class:`Discriminator` to use instead of building one.
+        shared_backbone: feed the head ``pl_module.features(x)`` with the gradient
+            stopped instead of ``x`` (the paper's Atari discriminator).
+        schedule: ``"pretrain"``, ``"joint"`` or ``"refresh"``.
+        pretrain_steps: discriminator steps before training (pretrain and refresh).
+        refresh_every_n_epochs: epochs between refreshes (refresh schedule).
+        refresh_steps: discriminator steps per refresh (default ``pretrain_steps``).
+        batch_size: expert and union samples per discriminator step (pretrain/refresh;
+            joint uses as many expert samples as the union batch has).
+        gradient_penalty: ``"interpolates"`` (the published code), ``"points"`` (the
+            paper's formula) or ``None``.
+        gp_coef: coefficient of the gradient penalty.
+        clip_max: cap on the weights.
+        clip_min: weights ``<= clip_min`` become 0 (a threshold, the published semantics).
+        delta: the paper's δ: weights ``< delta`` become 0.
+        normalize: self-normalise the weights to mean 1 over the union (over the batch in
+            the joint schedule).
+        optimizer_class: the discriminator's optimiser.
+        optimizer_kwargs: its keyword arguments (default ``{"lr": 3e-4}``).
+        sampler: apply the weights by resampling with this sampler instead of weighting
+            the loss (the callback keeps its weights up to date).
+        inference_batch_size: batch size of the full-union weight computation.
+        seed: seed of the discriminator's initialisation and its draws.
+        name: distinguishes two instances in a checkpoint.
+
+    Raises:
+        ValueError: on inconsistent settings (told which and how to fix).
+
+    Example:
+        >>> import torch, lightning as L
+        >>> from lightning_iswbc import DiscriminatorCallback, make_union
+        >>> expert = {"obs": torch.randn(16, 3), "action": torch.randn(16, 2)}
+        >>> supp = {"obs": torch.randn(64, 3), "action": torch.randn(64, 2)}
+        >>> union = make_union(expert, supp)
+        >>> cb = DiscriminatorCallback(expert, union, schedule="pretrain", pretrain_steps=5)
+        >>> cb.schedule, cb.apply
+        ('pretrain', 'loss')
+    """
+
+    def __init__(
+        self,
+        expert: Dataset[Any] | Mapping[str, Tensor],
+        union: UnionDataset,
+        *,
+        input_key: str = "obs",
+        target_key: str = "action",
+        target_embedding: str | TargetEmbedding = "identity",
+        num_classes: int | None = None,
+        embedding_dim: int | None = None,
+        hidden_sizes: Sequence[int] = (256, 256),
+        discriminator: Discriminator | None = None,
+        shared_backbone: bool = False,
+        schedule: Schedule = "joint",
+        pretrain_steps: int = 0,
+        refresh_every_n_epochs: int = 1,
+        refresh_steps: int | None = None,
+        batch_size: int = 256,
+        gradient_penalty: Penalty | None = None,
+        gp_coef: float = 1.0,
+        clip_max: float | None = None,
+        clip_min: float | None = None,
+        delta: float = 0.0,
+        normalize: bool = False,
+        optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        sampler: ImportanceWeightedSampler | None = None,
+        inference_batch_size: int = 4096,
+        seed: int = 0,
+        name: str = "",
+    ) -> None:
+        super().__init__(expert, union, batch_size=batch_size, sampler=sampler, seed=seed, name=name)
+        if schedule not in ("pretrain", "joint", "refresh"):
+            raise ValueError(f"`schedule` should be 'pretrain', 'joint' or 'refresh', got {schedule!r}")
+        if schedule in ("pretrain", "refresh") and pretrain_steps < 1:
+            raise ValueError(f"schedule={schedule!r} needs `pretrain_steps` >= 1, got {pretrain_steps}")
+        if refresh_every_n_epochs < 1:
+            raise ValueError(f"`refresh_every_n_epochs` should be >= 1, got {refresh_every_n_epochs}")
+        if gradient_penalty not in (None, "interpolates", "points"):
+            raise ValueError(f"`gradient_penalty` should be 'interpolates', 'points' or None, got {gradient_penalty!r}")
+        if gp_coef < 0:
+            raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
+        if delta < 0:
+            raise ValueError(f"`delta` should be >= 0, got {delta}")
+        _check_clip(clip_max, clip_min)
+        sample = self.expert[0]
+        for key in (input_key, target_key):
+            if key not in sample:
+                raise KeyError(f"expert samples have no key {key!r} (keys: {sorted(sample)}); set `input_key`/`target_key`")
+        self.input_key, self.target_key = input_key, target_key
+        self.target_embedding = target_embedding
+        self.num_classes, self.embedding_dim = num_classes, embedding_dim
+        self.hidden_sizes = tuple(hidden_sizes)
+        self.shared_backbone = shared_backbone
+        self.schedule: Schedule = schedule
+        self.pretrain_steps = pretrain_steps
+        self.refresh_every_n_epochs = refresh_every_n_epochs
+        self.refresh_steps = pretrain_steps if refresh_steps is None else refresh_steps
+        self.gradient_penalty: Penalty | None = gradient_penalty
+        self.gp_coef = gp_coef
+        self.clip_max, self.clip_min, self.delta, self.normalize = clip_max, clip_min, delta, normalize
+        self.optimizer_class = optimizer_class
+        self.optimizer_kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
+        self.inference_batch_size = inference_batch_size
+        self.discriminator = discriminator
+        self._optimizer: torch.optim.Optimizer | None = None
+        self._num_disc_steps = 0
+        self._pretrained = False
+        self._pending_state: dict[str, Any] | None = None
+        self._last_metrics: dict[str, Tensor] = {}
+
+    @property
+    def state_key(self) -> str:
+        return self._generate_state_key(input_key=self.input_key, target_key=self.target_key, name=self.name)
+
+    # ----------------------------------------------------------------- Lightning hooks
+    @override
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        super().setup(trainer, pl_module, stage)
+        if self.shared_backbone:
+            require_method(pl_module, HasFeatures, "shared_backbone=True")
+        if self.discriminator is None:
+            self.discriminator = self._build_discriminator(pl_module)
+        self.discriminator.to(self._device)
+        if self._optimizer is None:
+            self._optimizer = self.optimizer_class(self.discriminator.parameters(), **self.optimizer_kwargs)
+        if self._pending_state is not None:
+            self._load(self._pending_state)
+            self._pending_state = None
+
+    @override
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.schedule in ("pretrain", "refresh") and not self._pretrained:
+            rank_zero_info(f"DiscriminatorCallback: fitting the discriminator for {self.pretrain_steps} steps")
+            self._fit(pl_module, self.pretrain_steps)
+            self._pretrained = True
+            self._refresh_union_weights(pl_module)
+        elif self._weights is None and self.sampler is not None:
+            # Joint schedule with resampling: the first epoch needs weights to draw by.
+            self._refresh_union_weights(pl_module)
+
+    @override
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        super().on_train_epoch_end(trainer, pl_module)
+        if self._last_metrics and self.schedule != "joint":
+            pl_module.log_dict(self._last_metrics, on_step=False, on_epoch=True, batch_size=1)
+
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        assert self.discriminator is not None and self._optimizer is not None
+        return {
+            **self._base_state(),
+            "discriminator": self.discriminator.state_dict(),
+            "optimizer": self._optimizer.state_dict(),
+            "num_disc_steps": self._num_disc_steps,
+            "pretrained": self._pretrained,
+        }
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if self._optimizer is None:  # before setup: apply once the networks exist
+            self._pending_state = state_dict
+        else:
+            self._load(state_dict)
+
+    # ----------------------------------------------------------------- the rule
+    def _batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+        if self.schedule != "joint":
+            assert self._weights is not None
+            return self._weights[index.to(self._device)]
+        with torch.no_grad():
+            logits = self._logits(pl_module, batch)
+        w = self._postprocess(logits, require_nonzero=False)
+        n = len(index)
+        self._step(pl_module, self._draw(self.expert, n, self._step_generator(0, self._num_disc_steps)), batch)
+        pl_module.log_dict(self._last_metrics, on_step=True, on_epoch=False, batch_size=n)
+        pl_module.log("weights/batch_frac_zero", (w == 0).float().mean(), on_step=False, on_epoch=True, batch_size=n)
+        return w
+
+    def _on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.schedule == "joint":
+            self._refresh_union_weights(pl_module)
+        elif self.schedule == "refresh" and (trainer.current_epoch + 1) % self.refresh_every_n_epochs == 0:
+            self._fit(pl_module, self.refresh_steps)
+            self._refresh_union_weights(pl_module)
+
+    def _postprocess(self, logits: Tensor, require_nonzero: bool = True) -> Tensor:
+        return importance_weights(
+            logits,
+            clip_max=self.clip_max,
+            clip_min=self.clip_min,
+            delta=self.delta,
+            normalize=self.normalize,
+            require_nonzero=require_nonzero,
+        )
+
+    def _refresh_union_weights(self, pl_module: pl.LightningModule) -> None:
+        logits = self._over_union(lambda b: self._logits(pl_module, b), self.inference_batch_size)
+        self._set_union_weights(self._postprocess(logits))
+
+    # ----------------------------------------------------------------- discriminator
+    def _encode(self, pl_module: pl.LightningModule, x: Tensor) -> Tensor:
+        if not self.shared_backbone:
+            return x
+        with torch.no_grad():  # gradient stopped: the discriminator never trains the backbone
+            return pl_module.features(x).detach()  # type: ignore[operator]
+
+    def _logits(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:
+        assert self.discriminator is not None
+        x = self._encode(pl_module, batch[self.input_key])
+        return self.discriminator(x, batch[self.target_key])
+
+    def _fit(self, pl_module: pl.LightningModule, steps: int) -> None:
+        for _ in range(steps):
+            g = self._step_generator(1, self._num_disc_steps)
+            self._step(pl_module, self._draw(self.expert, self.batch_size, g), self._draw(self.union, self.batch_size, g))
+
+    def _step(self, pl_module: pl.LightningModule, expert: dict[str, Any], union: dict[str, Any]) -> None:
+        disc, opt = self.discriminator, self._optimizer
+        assert disc is not None and opt is not None
+        g = self._step_generator(2, self._num_disc_steps)
+        with torch.enable_grad():
+            ze = disc.head_input(self._encode(pl_module, expert[self.input_key]), expert[self.target_key])
+            zu = disc.head_input(self._encode(pl_module, union[self.input_key]), union[self.target_key])
+            le, lu = disc.head(ze), disc.head(zu)
+            loss = discriminator_loss(le, lu)
+            total = loss
+            if self.gradient_penalty == "interpolates" and self.gp_coef > 0:
+                total = total + self.gp_coef * gradient_penalty_interpolates(disc.head, ze, zu, generator=g)
+            elif self.gradient_penalty == "points" and self.gp_coef > 0:
+                total = total + self.gp_coef * gradient_penalty_points(disc.head, torch.cat([ze, zu]))
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+        if not torch.isfinite(total):
+            raise FloatingPointError(
+                f"the discriminator loss became {total.item()}: check the inputs for NaN/inf, or lower "
+                "the discriminator's learning rate"
+            )
+        self._all_reduce_grads(disc.parameters())
+        opt.step()
+        self._num_disc_steps += 1
+        acc_e, acc_u = discriminator_accuracy(le.detach(), lu.detach())
+        self._last_metrics = {"disc/loss": loss.detach(), "disc/acc_expert": acc_e, "disc/acc_union": acc_u}
+
+    def _build_discriminator(self, pl_module: pl.LightningModule) -> Discriminator:
+        sample = self.expert[0]
+        x = torch.as_tensor(sample[self.input_key]).unsqueeze(0)
+        y = torch.as_tensor(sample[self.target_key])
+        if self.shared_backbone:
+            with torch.no_grad():
+                input_dim = pl_module.features(x.to(pl_module.device)).reshape(1, -1).shape[1]  # type: ignore[operator]
+        else:
+            input_dim = x.reshape(1, -1).shape[1]
+        emb = self.target_embedding
+        if isinstance(emb, str):
+            num_classes = self.num_classes
+            if emb != "identity" and num_classes is None:
+                num_classes = self._infer_num_classes()
+            dim = max(1, y.numel()) if emb == "identity" else self.embedding_dim
+            emb = make_target_embedding(emb, dim=dim, num_classes=num_classes, seed=self.seed)
+        # Seeded so that every DDP rank (and every rerun) starts from the same network.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            return Discriminator(input_dim, emb, hidden_sizes=self.hidden_sizes)
+
+    def _infer_num_classes(self) -> int:
+        tensors = getattr(self.union, "tensors", None)
+        if tensors is not None:
+            return int(tensors[self.target_key].max()) + 1
+        return max(int(torch.as_tensor(self.union[i][self.target_key]).max()) for i in range(len(self.union))) + 1
+
+    def _load(self, state: dict[str, Any]) -> None:
+        assert self.discriminator is not None and self._optimizer is not None
+        self.discriminator.load_state_dict(state["discriminator"])
+        self._optimizer.load_state_dict(state["optimizer"])
+        self._num_disc_steps = int(state["num_disc_steps"])
+        self._pretrained = bool(state["pretrained"])
+        self._load_base_state(state)

@@ -1,0 +1,221 @@
+"""Expert/union tagging and the datasets the callbacks and learners read.
+
+Contract: every sample is a dict. Union samples carry ``index`` (position in the union)
+and ``is_expert`` (bool); the callbacks add ``weight``. The union is the expert samples
+first (indices ``0 .. n_E - 1``), then the supplementary ones.
+
+Two kinds of dataset:
+
+- :class:`TensorDictDataset` holds a dict of equal-length tensors and answers a whole
+  batch of indices with one indexing operation per key (``__getitems__``), which is what
+  PyTorch's ``DataLoader`` asks for when a dataset defines it. Use it with
+  ``collate_fn=batch_collate``; for MLP-sized models it is many times faster than
+  collating sample by sample.
+- Any map-style dataset returning dicts (images on disk, ...) works too, through
+  :class:`UnionDataset`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset, default_collate
+
+__all__ = [
+    "TensorDictDataset",
+    "UnionDataset",
+    "batch_collate",
+    "fetch_batch",
+    "make_union",
+]
+
+Sample = dict[str, Any]
+
+
+class TensorDictDataset(Dataset[Sample]):
+    """A dict of tensors with a shared first dimension, indexed a whole batch at a time.
+
+    Args:
+        tensors: a mapping from key to tensor; every tensor has the same length.
+
+    Raises:
+        ValueError: if there is no tensor or their lengths differ.
+
+    Example:
+        >>> ds = TensorDictDataset({"x": torch.arange(6.0).reshape(3, 2), "y": torch.tensor([0, 1, 0])})
+        >>> ds.__getitems__([2, 0])["y"]
+        tensor([0, 0])
+        >>> loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=batch_collate)
+        >>> next(iter(loader))["x"]
+        tensor([[0., 1.],
+                [2., 3.]])
+    """
+
+    def __init__(self, tensors: Mapping[str, Tensor]) -> None:
+        if not tensors:
+            raise ValueError("TensorDictDataset needs at least one tensor")
+        lengths = {k: len(v) for k, v in tensors.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"all tensors should have the same length, got {lengths}")
+        self.tensors = {k: torch.as_tensor(v) for k, v in tensors.items()}
+        for k, v in self.tensors.items():
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                raise ValueError(f"`{k}` holds NaN or inf values; clean or drop those samples first")
+        self._len = next(iter(lengths.values()))
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, index: int) -> Sample:
+        return {k: v[index] for k, v in self.tensors.items()}
+
+    def __getitems__(self, indices: Sequence[int] | Tensor) -> Sample:
+        idx = torch.as_tensor(indices, dtype=torch.long)
+        return {k: v[idx] for k, v in self.tensors.items()}
+
+
+def batch_collate(batch: Sample | list[Sample]) -> Sample:
+    """``collate_fn`` that passes a ready batch (from ``__getitems__``) through unchanged."""
+    if isinstance(batch, dict):
+        return batch
+    return default_collate(batch)
+
+
+def fetch_batch(dataset: Dataset[Sample], indices: Tensor) -> Sample:
+    """One batch from ``dataset`` at ``indices``: one indexing op when the dataset allows it."""
+    getitems = getattr(dataset, "__getitems__", None)
+    if getitems is not None:
+        return batch_collate(getitems(indices.tolist()))
+    return default_collate([dataset[int(i)] for i in indices])
+
+
+class UnionDataset(Dataset[Sample]):
+    """Expert samples first, then supplementary ones, each tagged ``index`` and ``is_expert``.
+
+    Build it with :func:`make_union`. Known corruption (``is_corrupted``) is kept on the
+    dataset for diagnostics only and never put into a batch, so no learner can train on it.
+
+    Attributes:
+        num_expert: number of expert samples (they are the first ``num_expert`` indices).
+        is_expert: bool tensor ``[len(self)]``.
+        is_corrupted: bool tensor ``[len(self)]`` (False on expert samples), or ``None``
+            when the caller does not know which samples are corrupted.
+    """
+
+    def __init__(
+        self,
+        expert: Dataset[Sample],
+        supplementary: Dataset[Sample],
+        is_corrupted: Tensor | None = None,
+    ) -> None:
+        n_e, n_s = _length(expert, "expert"), _length(supplementary, "supplementary")
+        if n_e == 0:
+            raise ValueError("the expert dataset is empty: ISW-BC needs at least one trusted sample")
+        self.expert, self.supplementary = expert, supplementary
+        self.num_expert = n_e
+        self.is_expert = torch.arange(n_e + n_s) < n_e
+        self.is_corrupted = None
+        if is_corrupted is not None:
+            flags = torch.as_tensor(is_corrupted, dtype=torch.bool).reshape(-1)
+            if len(flags) != n_s:
+                raise ValueError(
+                    f"`is_corrupted` should flag each of the {n_s} supplementary samples, got {len(flags)}"
+                )
+            self.is_corrupted = torch.cat([torch.zeros(n_e, dtype=torch.bool), flags])
+        _check_compatible(expert[0], supplementary[0] if n_s else None)
+
+    def __len__(self) -> int:
+        return len(self.is_expert)
+
+    def __getitem__(self, index: int) -> Sample:
+        index = int(index)
+        if index < 0:
+            index += len(self)
+        source = self.expert if index < self.num_expert else self.supplementary
+        sample = dict(source[index if index < self.num_expert else index - self.num_expert])
+        sample["index"] = torch.tensor(index)
+        sample["is_expert"] = torch.tensor(index < self.num_expert)
+        return sample
+
+
+class _TensorUnion(UnionDataset, TensorDictDataset):
+    """A union of two tensor datasets, stored concatenated so batches index once per key."""
+
+    def __init__(self, expert: TensorDictDataset, supplementary: TensorDictDataset, is_corrupted: Tensor | None):
+        UnionDataset.__init__(self, expert, supplementary, is_corrupted)
+        tensors = {k: torch.cat([expert.tensors[k], supplementary.tensors[k]]) for k in expert.tensors}
+        tensors["index"] = torch.arange(len(self.is_expert))
+        tensors["is_expert"] = self.is_expert.clone()
+        TensorDictDataset.__init__(self, tensors)
+
+    __len__ = TensorDictDataset.__len__
+    __getitem__ = TensorDictDataset.__getitem__
+
+
+def make_union(
+    expert: Dataset[Sample] | Mapping[str, Tensor],
+    supplementary: Dataset[Sample] | Mapping[str, Tensor],
+    *,
+    is_corrupted: Tensor | Sequence[bool] | None = None,
+) -> UnionDataset:
+    """The union ``D_U = D_E ∪ D_S``, tagged with ``index`` and ``is_expert``.
+
+    Args:
+        expert: trusted samples: a dict of tensors or a map-style dataset of dicts.
+        supplementary: imperfect samples, same keys and per-sample shapes.
+        is_corrupted: optional flags over the supplementary samples, for diagnostics
+            (weights on clean vs corrupted samples) only.
+
+    Returns:
+        A :class:`UnionDataset`; a :class:`TensorDictDataset` as well when both inputs
+        are tensors, so batches are fetched with one indexing operation.
+
+    Raises:
+        ValueError: on an empty expert set, keys or per-sample shapes that differ
+            between the two sets, or a mis-sized ``is_corrupted``.
+
+    Example:
+        >>> u = make_union({"x": torch.zeros(2, 3)}, {"x": torch.ones(4, 3)})
+        >>> len(u), u.num_expert, u.__getitems__([1, 2])["is_expert"].tolist()
+        (6, 2, [True, False])
+    """
+    e = TensorDictDataset(expert) if isinstance(expert, Mapping) else expert
+    s = TensorDictDataset(supplementary) if isinstance(supplementary, Mapping) else supplementary
+    flags = None if is_corrupted is None else torch.as_tensor(is_corrupted, dtype=torch.bool)
+    if isinstance(e, TensorDictDataset) and isinstance(s, TensorDictDataset):
+        return _TensorUnion(e, s, flags)
+    return UnionDataset(e, s, flags)
+
+
+def _length(ds: Dataset[Sample], name: str) -> int:
+    try:
+        return len(ds)  # type: ignore[arg-type]
+    except TypeError as err:
+        raise ValueError(f"the {name} dataset should be map-style with a length") from err
+
+
+def _check_compatible(expert_sample: Any, supp_sample: Any) -> None:
+    if not isinstance(expert_sample, Mapping):
+        raise ValueError(
+            f"samples should be dicts (e.g. {{'obs': ..., 'action': ...}}), got {type(expert_sample).__name__}"
+        )
+    reserved = {"index", "is_expert", "weight"} & set(expert_sample)
+    if reserved:
+        raise ValueError(f"sample keys {sorted(reserved)} are reserved for the union's tags; rename them")
+    if supp_sample is None:
+        return
+    if set(expert_sample) != set(supp_sample):
+        raise ValueError(
+            f"expert and supplementary samples should have the same keys, got "
+            f"{sorted(expert_sample)} and {sorted(supp_sample)}"
+        )
+    for k in expert_sample:
+        se, ss = torch.as_tensor(expert_sample[k]).shape, torch.as_tensor(supp_sample[k]).shape
+        if se != ss:
+            raise ValueError(
+                f"`{k}` has per-sample shape {tuple(se)} in the expert data but {tuple(ss)} in the "
+                "supplementary data; they must match"
+            )

@@ -1,0 +1,31 @@
+"""Pure tensor maths of importance-weighted learning: no Lightning, no state."""
+
+from lightning_iswbc.functional.losses import (
+    discriminator_accuracy,
+    discriminator_loss,
+    gradient_penalty_interpolates,
+    gradient_penalty_points,
+    weighted_nll,
+)
+from lightning_iswbc.functional.weights import (
+    clip_weights,
+    density_ratio_from_logits,
+    effective_sample_size,
+    importance_weights,
+    self_normalize,
+    threshold_weights,
+)
+
+__all__ = [
+    "clip_weights",
+    "density_ratio_from_logits",
+    "discriminator_accuracy",
+    "discriminator_loss",
+    "effective_sample_size",
+    "gradient_penalty_interpolates",
+    "gradient_penalty_points",
+    "importance_weights",
+    "self_normalize",
+    "threshold_weights",
+    "weighted_nll",
+]
