@@ -1,0 +1,147 @@
+"""Atari recipe: the DQN Replay format loader, stacking, union batches, a tiny benchmark."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from lightning_iswbc import fetch_batch
+from recipes.atari.replay import (
+    BYTES_PER_TRANSITION,
+    ReplayDataset,
+    SplitBatchSampler,
+    checkpoint_exists,
+    load_setting,
+    read_checkpoint,
+    write_checkpoint,
+)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _frames(n: int) -> np.ndarray:
+    # Frame i is filled with the value i + 1, so that stacks can be read back.
+    vals = (np.arange(n) % 200 + 1).astype(np.uint8)
+    return np.broadcast_to(vals[:, None, None], (n, 84, 84)).copy()
+
+
+def _write(directory, ckpt: int, n: int, terminal_at=(), num_actions: int = 9) -> None:
+    rng = np.random.default_rng(ckpt)
+    term = np.zeros(n, np.uint8)
+    term[list(terminal_at)] = 1
+    write_checkpoint(str(directory), ckpt, _frames(n), rng.integers(num_actions, size=n).astype(np.int32),
+                     rng.random(n).astype(np.float32), term)  # fmt: skip
+
+
+@pytest.fixture
+def replay_dir(tmp_path):
+    for c in (45, 46, 47, 48, 49):
+        _write(tmp_path, c, 40, terminal_at=(9, 25))
+    return tmp_path
+
+
+def test_files_are_the_dqn_replay_layout(replay_dir):
+    names = sorted(os.listdir(replay_dir))
+    for k in ("observation", "action", "reward", "terminal"):
+        assert f"$store$_{k}_ckpt.49.gz" in names
+    assert "add_count_ckpt.49.gz" in names and "invalid_range_ckpt.49.gz" in names
+    with gzip.open(replay_dir / "$store$_observation_ckpt.49.gz") as f:
+        obs = np.load(f, allow_pickle=False)
+    assert obs.dtype == np.uint8 and obs.shape == (40, 84, 84)
+    with gzip.open(replay_dir / "$store$_action_ckpt.49.gz") as f:
+        assert np.load(f, allow_pickle=False).dtype == np.int32
+    assert checkpoint_exists(str(replay_dir), 49) and not checkpoint_exists(str(replay_dir), 44)
+
+
+def test_read_first_k_and_errors(replay_dir, tmp_path):
+    d = read_checkpoint(str(replay_dir), 49, first=12)
+    assert len(d["observation"]) == 12 and d["terminal"][9] == 1
+    with pytest.raises(FileNotFoundError, match=r"observation_ckpt\.3\.gz"):
+        read_checkpoint(str(replay_dir), 3)
+    with pytest.raises(ValueError, match="single frames"):
+        write_checkpoint(str(tmp_path / "x"), 0, np.zeros((2, 84, 84, 4), np.uint8), np.zeros(2), np.zeros(2), np.zeros(2))
+    # A pickled object array is refused: replay files are data, never code.
+    bad = tmp_path / "bad"
+    _write(bad, 1, 5)
+    with gzip.open(bad / "$store$_action_ckpt.1.gz", "wb") as f:
+        np.save(f, np.array([{"a": 1}] * 5, dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match="allow_pickle"):
+        read_checkpoint(str(bad), 1)
+
+
+def test_stacks_respect_episode_boundaries(replay_dir):
+    ds = ReplayDataset([read_checkpoint(str(replay_dir), 49)])
+    obs = ds.__getitems__([0, 2, 5, 10, 11, 13, 26])["obs"]
+    assert obs.dtype == torch.uint8 and obs.shape == (7, 4, 84, 84)
+    first_pixel = obs[:, :, 0, 0].tolist()  # frame i holds the value i + 1
+    assert first_pixel == [
+        [0, 0, 0, 1],  # start of the slice: zeros before it
+        [0, 1, 2, 3],
+        [3, 4, 5, 6],
+        [0, 0, 0, 11],  # 9 is terminal: episode 2 starts at 10
+        [0, 0, 11, 12],
+        [11, 12, 13, 14],
+        [0, 0, 0, 27],  # 25 is terminal
+    ]
+    # Single-sample access agrees with the batch, and frames are stored once.
+    assert torch.equal(ds[13]["obs"], obs[5])
+    assert ds.nbytes == len(ds) * BYTES_PER_TRANSITION
+
+
+def test_union_buffers_never_share_a_stack(replay_dir):
+    data = load_setting(str(replay_dir), first=20)
+    u = data.union
+    assert len(u) == 100 and u.num_expert == 20
+    assert u.buffer_ranges == [(0, 20), (20, 40), (40, 60), (60, 80), (80, 100)]
+    b = fetch_batch(u, torch.tensor([0, 19, 20, 21, 99]))
+    assert b["is_expert"].tolist() == [True, True, False, False, False]
+    assert b["index"].tolist() == [0, 19, 20, 21, 99]
+    px = b["obs"][:, :, 0, 0].tolist()
+    assert px[2] == [0, 0, 0, 1]  # first transition of buffer 45: nothing from the expert buffer before it
+    assert px[3] == [0, 0, 1, 2]
+    assert px[1] == [17, 18, 19, 20]
+    assert torch.equal(u[21]["obs"], b["obs"][3])
+    assert data.num_actions == 9
+
+
+def test_noisy_setting_replaces_one_buffer(replay_dir):
+    clean = load_setting(str(replay_dir), "full_replay", first=40)
+    noisy = load_setting(str(replay_dir), "noisy_expert", first=40, num_actions=9, seed=3)
+    a_c, a_n = clean.union.all.actions, noisy.union.all.actions
+    changed = torch.zeros(200, dtype=torch.bool)
+    changed[40:80] = True  # checkpoint 45 comes first among the supplementary buffers
+    assert torch.equal(a_c[~changed], a_n[~changed])
+    assert (a_c[changed] != a_n[changed]).float().mean() > 0.5
+    assert int(a_n.max()) < 9
+    assert noisy.union.is_corrupted.tolist() == changed.tolist()
+    assert clean.union.is_corrupted is None
+    again = load_setting(str(replay_dir), "noisy_expert", first=40, num_actions=9, seed=3)
+    assert torch.equal(again.union.all.actions, a_n)
+    with pytest.raises(ValueError, match="noisy_ckpt"):
+        load_setting(str(replay_dir), "noisy_expert", noisy_ckpt=49)
+    with pytest.raises(ValueError, match="setting"):
+        load_setting(str(replay_dir), "mixed")
+
+
+def test_split_batch_sampler_is_even_and_deterministic():
+    s = SplitBatchSampler([(0, 10), (10, 1000), (1000, 1010)], batch_size=7, num_batches=50, seed=1)
+    batches = list(s)
+    assert len(batches) == len(s) == 50
+    idx = torch.tensor(batches)
+    assert ((idx[:, :3] >= 0) & (idx[:, :3] < 10)).all()
+    assert ((idx[:, 3:5] >= 10) & (idx[:, 3:5] < 1000)).all()
+    assert ((idx[:, 5:] >= 1000) & (idx[:, 5:] < 1010)).all()
+    assert batches == list(s)
+    s.set_epoch(1)
+    assert batches != list(s)
+    with pytest.raises(ValueError, match="number of buffers"):
+        SplitBatchSampler([(0, 1), (1, 2)], batch_size=1, num_batches=1)
+    with pytest.raises(ValueError, match="stop > start"):
+        SplitBatchSampler([(3, 3)], batch_size=1, num_batches=1)
