@@ -1,0 +1,264 @@
+"""Trajectories, the paper's data settings, and the two on-disk formats (Minari, D4RL HDF5).
+
+A trajectory is a dict of NumPy arrays: ``obs [T, d]``, ``next_obs [T, d]``,
+``action [T, a]``, ``reward [T]``, ``terminal [T]`` (true termination, not the 1000-step
+time limit). Episodes are split at termination and at 1000 steps (Gymnasium's limit).
+
+Settings are *built at load time* from two sources, so the same code runs on our
+generated data and on the public Minari data sets (``mujoco/hopper/expert-v0`` as the
+expert source, ``mujoco/hopper/simple-v0`` as a random-ish source):
+
+- ``expert``: 1 expert trajectory as expert data; the supplementary data is empty of
+  anything else, so only BC applies (kept for the paper's first column).
+- ``noisy_expert``: supplementary = 10 clean expert trajectories + 5 expert
+  trajectories whose actions are replaced by U[-1, 1] (flagged as corrupted).
+- ``expert_random``: supplementary = 10 expert + 10 random-policy trajectories
+  (the random ones flagged as corrupted).
+
+Scarce expert data (calibration): the single expert trajectory is subsampled every
+``subsample``-th step (GAIL's protocol; default 20 → 50 of 1000 transitions), because a
+linear ARS expert is so easy to clone that BC on a whole trajectory nearly matches it.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+
+Trajectory = dict[str, np.ndarray]
+SETTINGS = ("expert", "noisy_expert", "expert_random")
+KEYS = ("obs", "next_obs", "action", "reward", "terminal")
+
+
+def collect(env_id: str, policy, n_episodes: int, seed: int, max_steps: int = 1000) -> list[Trajectory]:
+    """Roll out ``policy(obs) -> action`` for ``n_episodes`` episodes seeded ``seed + i``."""
+    env = gym.make(env_id, max_episode_steps=max_steps)
+    out = []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=seed + i)
+        env.action_space.seed(seed + i)
+        rows: dict[str, list] = {k: [] for k in KEYS}
+        done = False
+        while not done:
+            a = np.asarray(policy(obs), dtype=np.float32)
+            nxt, r, term, trunc, _ = env.step(a)
+            for k, v in zip(KEYS, (obs, nxt, a, r, term)):
+                rows[k].append(v)
+            obs, done = nxt, term or trunc
+        out.append({k: np.asarray(v, dtype=np.bool_ if k == "terminal" else np.float32) for k, v in rows.items()})
+    env.close()
+    return out
+
+
+def random_policy(env_id: str, seed: int):
+    """The uniform policy on the action box, seeded."""
+    space = gym.make(env_id).action_space
+    rng = np.random.default_rng(seed)
+    return lambda _obs: rng.uniform(space.low, space.high).astype(np.float32)
+
+
+def returns(trajs: list[Trajectory]) -> np.ndarray:
+    """Undiscounted return of each trajectory."""
+    return np.asarray([t["reward"].sum() for t in trajs])
+
+
+# ----------------------------------------------------------------------------- Minari
+def to_minari(dataset_id: str, trajs: list[Trajectory], env_id: str, **metadata):
+    """Write ``trajs`` as a local Minari dataset (no JAX needed: buffers built from arrays).
+
+    The dataset lands under ``$MINARI_DATASETS_PATH`` (set it to a local folder).
+    """
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    buffers = [
+        EpisodeBuffer(
+            id=i,
+            observations=np.concatenate([t["obs"], t["next_obs"][-1:]]),
+            actions=t["action"],
+            rewards=t["reward"].astype(np.float64),
+            terminations=t["terminal"],
+            truncations=np.r_[np.zeros(len(t["reward"]) - 1, bool), not t["terminal"][-1]],
+            infos={},
+        )
+        for i, t in enumerate(trajs)
+    ]
+    return minari.create_dataset_from_buffers(dataset_id=dataset_id, buffer=buffers, env=env_id, **metadata)
+
+
+def load_minari(dataset_id: str) -> list[Trajectory]:
+    """Trajectories of a local Minari dataset (ours, or a downloaded public one)."""
+    import minari
+
+    ds = minari.load_dataset(dataset_id)
+    out = []
+    for ep in ds.iterate_episodes():
+        o = np.asarray(ep.observations, dtype=np.float32)
+        out.append({"obs": o[:-1], "next_obs": o[1:], "action": np.asarray(ep.actions, dtype=np.float32),
+                    "reward": np.asarray(ep.rewards, dtype=np.float32),
+                    "terminal": np.asarray(ep.terminations, dtype=np.bool_)})
+    return out
+
+
+def minari_ids(env_id: str, namespace: str = "iswbc") -> tuple[str, str]:
+    """Our dataset IDs for ``env_id``: ``(expert source, random source)``."""
+    name = env_id.split("-")[0].lower()
+    return f"{namespace}/{name}/expert-v0", f"{namespace}/{name}/random-v0"
+
+
+def ensure_minari(env_id: str, n_expert: int = 16, n_random: int = 10, seed: int = 0,
+                  expert_dir: str | Path | None = None) -> tuple[str, str]:
+    """Generate (once) the expert-source and random-source datasets of ``env_id``.
+
+    Uses a file lock so that parallel benchmark processes create each dataset once.
+    """
+    import fcntl
+
+    import minari
+
+    from recipes.mujoco.experts import EXPERT_DIR, load_expert
+
+    root = Path(os.environ.setdefault("MINARI_DATASETS_PATH", str(Path("runs/minari").absolute())))
+    root.mkdir(parents=True, exist_ok=True)
+    eid, rid = minari_ids(env_id)
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        local = set(minari.list_local_datasets())
+        if eid not in local:
+            expert = load_expert(env_id, expert_dir or EXPERT_DIR)
+            to_minari(eid, collect(env_id, expert.act, n_expert, seed=seed), env_id, algorithm_name="ARS (linear)",
+                      ref_min_score=expert.random_return, ref_max_score=expert.mean_return)
+        if rid not in local:
+            to_minari(rid, collect(env_id, random_policy(env_id, seed), n_random, seed=seed + 500), env_id,
+                      algorithm_name="uniform random")
+    return eid, rid
+
+
+# ----------------------------------------------------------------------------- HDF5
+def to_hdf5(path: str | Path, trajs: list[Trajectory]) -> None:
+    """Write ``trajs`` flat in D4RL's layout (``observations``, ``actions``, ``rewards``,
+    ``terminals``, ``timeouts``, ``next_observations``)."""
+    import h5py
+
+    cat = {k: np.concatenate([t[k] for t in trajs]) for k in KEYS}
+    timeouts = np.concatenate([np.r_[np.zeros(len(t["reward"]) - 1, bool), not t["terminal"][-1]] for t in trajs])
+    with h5py.File(path, "w") as f:
+        for name, key in (("observations", "obs"), ("next_observations", "next_obs"), ("actions", "action"),
+                          ("rewards", "reward"), ("terminals", "terminal")):
+            f.create_dataset(name, data=cat[key])
+        f.create_dataset("timeouts", data=timeouts)
+
+
+def load_hdf5(path: str | Path) -> list[Trajectory]:
+    """Trajectories of a D4RL-style HDF5 file, split at ``terminals | timeouts``.
+
+    ``next_observations`` is used when present; otherwise the next row's observation
+    (D4RL's older files), and the last transition of a file without it is dropped.
+    """
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        obs = np.asarray(f["observations"], np.float32)
+        act = np.asarray(f["actions"], np.float32)
+        rew = np.asarray(f["rewards"], np.float32).reshape(-1)
+        term = np.asarray(f["terminals"], bool).reshape(-1)
+        tout = np.asarray(f["timeouts"], bool).reshape(-1) if "timeouts" in f else np.zeros_like(term)
+        nxt = np.asarray(f["next_observations"], np.float32) if "next_observations" in f else None
+    if nxt is None:
+        nxt, n = np.concatenate([obs[1:], obs[-1:]]), len(obs) - 1
+        obs, act, rew, term, tout = obs[:n], act[:n], rew[:n], term[:n], tout[:n]
+    ends = np.flatnonzero(term | tout).tolist()
+    if not ends or ends[-1] != len(obs) - 1:
+        ends.append(len(obs) - 1)
+    out, start = [], 0
+    for e in ends:
+        s = slice(start, e + 1)
+        out.append({"obs": obs[s], "next_obs": nxt[s], "action": act[s], "reward": rew[s], "terminal": term[s]})
+        start = e + 1
+    return out
+
+
+# ----------------------------------------------------------------------------- settings
+@dataclass
+class OfflineData:
+    """The tensors one run trains on (states already normalised with supplementary stats).
+
+    Attributes:
+        expert: dict of tensors (``obs``, ``action``, ``next_obs``, ``is_init``, ``done``).
+        supplementary: the same keys.
+        is_corrupted: bool flags over the supplementary samples.
+        obs_mean: supplementary state mean (apply to the environment's states too).
+        obs_std: supplementary state std + 1e-3.
+    """
+
+    expert: dict[str, Tensor]
+    supplementary: dict[str, Tensor]
+    is_corrupted: Tensor
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+
+    def oracle_expert(self) -> dict[str, Tensor]:
+        """Expert data plus the clean part of the supplementary data (the oracle's set)."""
+        clean = ~self.is_corrupted
+        return {k: torch.cat([v, self.supplementary[k][clean]]) for k, v in self.expert.items()}
+
+
+def make_setting(setting: str, expert_trajs: list[Trajectory], random_trajs: list[Trajectory],
+                 subsample: int = 20, n_clean: int = 10, n_noisy: int = 5, n_random: int = 10,
+                 seed: int = 0) -> OfflineData:
+    """Build one of :data:`SETTINGS` from an expert source and a random source.
+
+    Trajectory 0 of the expert source is the expert data (every ``subsample``-th step,
+    starting at step 0); trajectories ``1 .. n_clean + n_noisy`` are supplementary.
+
+    Raises:
+        ValueError: on an unknown setting or too few source trajectories.
+    """
+    if setting not in SETTINGS:
+        raise ValueError(f"`setting` should be one of {SETTINGS}, got {setting!r}")
+    need = 1 + n_clean + (n_noisy if setting == "noisy_expert" else 0)
+    if len(expert_trajs) < need:
+        raise ValueError(f"setting {setting!r} needs {need} expert trajectories, the source has {len(expert_trajs)}")
+    if setting == "expert_random" and len(random_trajs) < n_random:
+        raise ValueError(f"setting 'expert_random' needs {n_random} random trajectories, got {len(random_trajs)}")
+    if subsample < 1:
+        raise ValueError(f"`subsample` should be >= 1, got {subsample}")
+    rng = np.random.default_rng(seed)
+    expert = [{k: v[::subsample] for k, v in _with_flags(expert_trajs[0]).items()}]
+    supp, bad = [_with_flags(t) for t in expert_trajs[1 : 1 + n_clean]], [False] * n_clean
+    if setting == "noisy_expert":
+        for t in expert_trajs[1 + n_clean : need]:
+            t = _with_flags(t)
+            t["action"] = rng.uniform(-1, 1, t["action"].shape).astype(np.float32)
+            supp.append(t)
+            bad.append(True)
+    elif setting == "expert_random":
+        supp += [_with_flags(t) for t in random_trajs[:n_random]]
+        bad += [True] * n_random
+    s_obs = np.concatenate([t["obs"] for t in supp])
+    mean, std = s_obs.mean(0), s_obs.std(0) + 1e-3
+    flags = torch.as_tensor(np.concatenate([np.full(len(t["reward"]), b) for t, b in zip(supp, bad)]))
+    return OfflineData(_tensors(expert, mean, std), _tensors(supp, mean, std), flags, mean, std)
+
+
+def _with_flags(t: Trajectory) -> Trajectory:
+    t = dict(t)
+    t["is_init"] = np.arange(len(t["reward"])) == 0
+    return t
+
+
+def _tensors(trajs: list[Trajectory], mean: np.ndarray, std: np.ndarray) -> dict[str, Tensor]:
+    cat = {k: np.concatenate([t[k] for t in trajs]) for k in ("obs", "next_obs", "action", "terminal", "is_init")}
+    return {
+        "obs": torch.as_tensor((cat["obs"] - mean) / std, dtype=torch.float32),
+        "next_obs": torch.as_tensor((cat["next_obs"] - mean) / std, dtype=torch.float32),
+        "action": torch.as_tensor(cat["action"], dtype=torch.float32),
+        "done": torch.as_tensor(cat["terminal"], dtype=torch.float32),
+        "is_init": torch.as_tensor(cat["is_init"]),
+    }

@@ -1,0 +1,173 @@
+"""Linear ARS experts for the MuJoCo v5 tasks, trained here (nothing can be downloaded).
+
+Augmented Random Search (Mania et al., 2018) with sb3-contrib's ``ARS`` and a linear
+policy on normalised observations. A trained expert is exported to a small ``.npz``
+(weight matrix + observation mean/variance + measured returns) so that data
+generation needs only NumPy, not sb3.
+
+Retrain (resumable: checkpoints in ``--work``; log in ``--work/<env>.log``)::
+
+    nice -n 10 python -m recipes.mujoco.experts --env Hopper-v5 --steps 2000000
+
+Hyperparameters follow the ARS paper's Table 9 (directions, top directions, step
+size, noise) with ``alive_bonus_offset=-1`` for the tasks with an alive bonus: ARS
+searches without it, otherwise it learns to stand still.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+EXPERT_DIR = Path(__file__).parent / "experts"
+
+#: env -> (n_delta, n_top, learning_rate, delta_std, alive_bonus_offset)
+ARS_HPARAMS: dict[str, tuple[int, int, float, float, float]] = {
+    "Hopper-v5": (8, 4, 0.02, 0.025, -1.0),
+    "HalfCheetah-v5": (32, 4, 0.02, 0.03, 0.0),
+    "Walker2d-v5": (40, 30, 0.03, 0.025, -1.0),
+    "Ant-v5": (60, 20, 0.015, 0.025, -1.0),
+}
+
+
+@dataclass
+class LinearExpert:
+    """A linear policy ``a = clip(W · clip((s - mean) / sqrt(var + eps), ±clip_obs), -1, 1)``.
+
+    Attributes:
+        weight: ``[act_dim, obs_dim]`` matrix.
+        obs_mean: observation mean used by VecNormalize during training.
+        obs_var: observation variance used by VecNormalize.
+        clip_obs: VecNormalize's clip on normalised observations.
+        epsilon: VecNormalize's epsilon.
+        mean_return: measured mean return (deterministic, ``n_episodes`` seeds).
+        std_return: its standard deviation.
+        random_return: mean return of the uniform-random policy.
+    """
+
+    weight: np.ndarray
+    obs_mean: np.ndarray
+    obs_var: np.ndarray
+    clip_obs: float = 10.0
+    epsilon: float = 1e-8
+    mean_return: float = float("nan")
+    std_return: float = float("nan")
+    random_return: float = float("nan")
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action for one observation (or a batch)."""
+        z = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
+        return np.clip(z @ self.weight.T, -1.0, 1.0).astype(np.float32)
+
+    def save(self, path: str | Path) -> None:
+        """Write the expert to ``path`` (``.npz``)."""
+        np.savez(path, **{k: np.asarray(v) for k, v in self.__dict__.items()})
+
+    @classmethod
+    def load(cls, path: str | Path) -> LinearExpert:
+        """Read an expert written by :meth:`save`."""
+        with np.load(path) as f:
+            kw = {k: f[k] for k in f.files}
+        return cls(**{k: (v if v.ndim else float(v)) for k, v in kw.items()})
+
+
+def load_expert(env_id: str, directory: str | Path = EXPERT_DIR) -> LinearExpert:
+    """Load the committed expert of ``env_id`` (e.g. ``Hopper-v5``)."""
+    path = Path(directory) / f"{env_id}.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"No expert at {path}; train it with `python -m recipes.mujoco.experts --env {env_id}`")
+    return LinearExpert.load(path)
+
+
+def rollout_returns(env_id: str, policy, n_episodes: int, seed: int) -> np.ndarray:
+    """Returns of ``policy(obs) -> action`` over ``n_episodes`` episodes seeded ``seed + i``."""
+    env = gym.make(env_id)
+    out = []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(policy(obs))
+            total += float(r)
+            done = term or trunc
+        out.append(total)
+    env.close()
+    return np.asarray(out)
+
+
+def random_returns(env_id: str, n_episodes: int, seed: int) -> np.ndarray:
+    """Returns of the uniform-random policy on [-1, 1]^d (all four tasks have this action box)."""
+    rng = np.random.default_rng(seed)
+    dim = gym.make(env_id).action_space.shape[0]
+    return rollout_returns(env_id, lambda _: rng.uniform(-1, 1, dim).astype(np.float32), n_episodes, seed)
+
+
+def train(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> LinearExpert:
+    """Train (or resume) ARS on ``env_id`` up to ``steps`` env steps; return the exported expert."""
+    from sb3_contrib import ARS
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    work.mkdir(parents=True, exist_ok=True)
+    ckpt, norm_path, log = work / f"{env_id}.zip", work / f"{env_id}_vecnorm.pkl", work / f"{env_id}.log"
+    venv = make_vec_env(env_id, n_envs=1, seed=seed)
+    if ckpt.exists():
+        venv = VecNormalize.load(str(norm_path), venv)
+        model = ARS.load(str(ckpt), env=venv)
+    else:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
+        n_delta, n_top, lr, std, offset = ARS_HPARAMS[env_id]
+        model = ARS("LinearPolicy", venv, n_delta=n_delta, n_top=n_top, learning_rate=lr, delta_std=std,
+                    alive_bonus_offset=offset, seed=seed, verbose=0)
+    t0 = time.time()
+    while model.num_timesteps < steps:
+        model.learn(total_timesteps=chunk, reset_num_timesteps=False)
+        model.save(str(ckpt))
+        venv.save(str(norm_path))
+        expert = export(model, venv)
+        ret = rollout_returns(env_id, expert.act, 3, seed=10_000).mean()
+        with open(log, "a") as f:
+            f.write(f"{env_id} steps={model.num_timesteps} wall={time.time() - t0:.0f}s eval3={ret:.1f}\n")
+    return export(model, venv)
+
+
+def export(model, venv) -> LinearExpert:
+    """The sb3 model's linear map and VecNormalize statistics as a :class:`LinearExpert`."""
+    (layer,) = [m for m in model.policy.action_net.modules() if hasattr(m, "weight")]
+    return LinearExpert(weight=layer.weight.detach().cpu().numpy().astype(np.float64),
+                        obs_mean=venv.obs_rms.mean.copy(), obs_var=venv.obs_rms.var.copy(),
+                        clip_obs=float(venv.clip_obs), epsilon=float(venv.epsilon))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", required=True, choices=sorted(ARS_HPARAMS))
+    p.add_argument("--steps", type=int, default=2_000_000, help="total environment steps of ARS")
+    p.add_argument("--chunk", type=int, default=100_000, help="env steps between checkpoints/log lines")
+    p.add_argument("--work", type=Path, default=Path("runs/mujoco_experts"), help="checkpoints and logs")
+    p.add_argument("--episodes", type=int, default=10, help="episodes for the measured returns")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=EXPERT_DIR)
+    args = p.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    expert = train(args.env, args.steps, args.work, args.chunk, args.seed)
+    rets = rollout_returns(args.env, expert.act, args.episodes, seed=1_000)
+    expert.mean_return, expert.std_return = float(rets.mean()), float(rets.std())
+    expert.random_return = float(random_returns(args.env, args.episodes, seed=1_000).mean())
+    args.out.mkdir(parents=True, exist_ok=True)
+    expert.save(args.out / f"{args.env}.npz")
+    print(f"{args.env}: expert {expert.mean_return:.1f} ± {expert.std_return:.1f} over {args.episodes} episodes, "
+          f"random {expert.random_return:.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,157 @@
+"""The learner: a tanh-squashed Gaussian MLP policy as a LightningModule, and its evaluation.
+
+One module serves every method: it reduces its per-sample negative log-likelihood with
+:func:`lightning_iswbc.weighted_mean`, so it is BC on expert data, NBCU on the union,
+ISW-BC / DemoDICE / DWBC with their weighting callbacks. ``log_prob(batch)`` is what
+DWBC's callback reads.
+
+Numerics follow the published ISW-BC code: mean clipped to [-7, 7], log-std to [-5, 2],
+target actions clamped to ±(1 - 1e-6) before ``atanh``, and the log-determinant of tanh
+written as ``2 (log 2 - u - softplus(-2u))``, which is exact and stable for large |u|.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from lightning_iswbc import weighted_mean
+
+MEAN_CLIP = 7.0
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+ACTION_EPS = 1e-6
+
+
+def mlp(sizes: Sequence[int]) -> nn.Sequential:
+    """ReLU MLP with the given layer sizes (no activation after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers += [nn.Linear(sizes[i], sizes[i + 1]), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class TanhGaussian(nn.Module):
+    """``a = tanh(u)``, ``u ~ N(mean(s), diag(std(s)^2))``; one trunk, two linear heads."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256)) -> None:
+        super().__init__()
+        self.trunk = nn.Sequential(mlp([obs_dim, *hidden]), nn.ReLU())
+        self.mean = nn.Linear(hidden[-1], act_dim)
+        self.log_std = nn.Linear(hidden[-1], act_dim)
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.trunk(obs)
+        return self.mean(h).clamp(-MEAN_CLIP, MEAN_CLIP), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
+        """Per-sample ``log π(a|s)`` ``[n]`` of actions in [-1, 1]."""
+        mean, log_std = self(obs)
+        a = action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS)
+        u = torch.atanh(a)
+        gauss = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+        return (gauss - log_det).sum(-1)
+
+    @torch.no_grad()
+    def act(self, obs: Tensor) -> Tensor:
+        """Deterministic action ``tanh(mean)``."""
+        return torch.tanh(self(obs)[0])
+
+
+class PolicyModule(L.LightningModule):
+    """Weighted maximum likelihood of a :class:`TanhGaussian` policy.
+
+    Training batches hold states already normalised with the supplementary statistics;
+    ``obs_mean``/``obs_std`` are kept as buffers so the module acts on raw states.
+
+    Args:
+        obs_dim: state dimension.
+        act_dim: action dimension.
+        obs_mean: mean used to normalise states (supplementary data).
+        obs_std: std used to normalise states (+1e-3).
+        lr: Adam learning rate.
+        weight_decay: Adam weight decay.
+        hidden: hidden layer widths.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, obs_mean: np.ndarray | None = None,
+                 obs_std: np.ndarray | None = None, lr: float = 3e-4, weight_decay: float = 0.0,
+                 hidden: Sequence[int] = (256, 256)) -> None:
+        super().__init__()
+        self.policy = TanhGaussian(obs_dim, act_dim, hidden)
+        self.lr, self.weight_decay = lr, weight_decay
+        self.register_buffer("obs_mean", torch.as_tensor(np.zeros(obs_dim) if obs_mean is None else obs_mean,
+                                                         dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(np.ones(obs_dim) if obs_std is None else obs_std,
+                                                        dtype=torch.float32))
+
+    def log_prob(self, batch: Mapping[str, Any]) -> Tensor:
+        """Per-sample log-likelihood of the batch's actions (DWBC reads it)."""
+        return self.policy.log_prob(batch["obs"], batch["action"])
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        loss = weighted_mean(-self.log_prob(batch), batch)
+        # Epoch-level logging only: a per-step log is a measurable share of a ~2 ms step.
+        self.log("train/nll", loss, on_step=False, on_epoch=True, batch_size=len(batch["obs"]))
+        return loss
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+
+    @torch.no_grad()
+    def act(self, raw_obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions for raw (unnormalised) states ``[n, d]``."""
+        x = (torch.as_tensor(raw_obs, dtype=torch.float32, device=self.device) - self.obs_mean) / self.obs_std
+        return self.policy.act(x).cpu().numpy()
+
+
+def evaluate(env_id: str, act, n_episodes: int, seed: int) -> np.ndarray:
+    """Returns of ``act([n, d] raw states) -> [n, a]`` over ``n_episodes`` episodes run side by
+    side (one batched forward per step), episode ``i`` reset with ``seed + i``."""
+    envs = [gym.make(env_id) for _ in range(n_episodes)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    total, live = np.zeros(n_episodes), np.ones(n_episodes, bool)
+    while live.any():
+        idx = np.flatnonzero(live)
+        actions = act(obs[idx])
+        for j, i in enumerate(idx):
+            o, r, term, trunc, _ = envs[i].step(actions[j])
+            obs[i], total[i] = o, total[i] + r
+            live[i] = not (term or trunc)
+    for e in envs:
+        e.close()
+    return total
+
+
+class EvalCallback(L.Callback):
+    """Evaluates the deterministic policy every ``every_n_steps`` training steps.
+
+    Attributes:
+        history: list of ``(step, mean_return, returns)``.
+        eval_seconds: wall time spent evaluating (excluded from training speed).
+    """
+
+    def __init__(self, env_id: str, every_n_steps: int, n_episodes: int = 10, seed: int = 2021) -> None:
+        self.env_id, self.every_n_steps, self.n_episodes, self.seed = env_id, every_n_steps, n_episodes, seed
+        self.history: list[tuple[int, float, list[float]]] = []
+        self.eval_seconds = 0.0
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
+        step = trainer.global_step
+        if step % self.every_n_steps == 0 or step == trainer.max_steps:
+            if self.history and self.history[-1][0] == step:
+                return
+            t0 = time.perf_counter()
+            rets = evaluate(self.env_id, pl_module.act, self.n_episodes, self.seed)
+            self.eval_seconds += time.perf_counter() - t0
+            self.history.append((step, float(rets.mean()), rets.tolist()))
+            pl_module.log("eval/return", float(rets.mean()), on_step=True, on_epoch=False, batch_size=1)

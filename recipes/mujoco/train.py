@@ -1,0 +1,182 @@
+"""One training run: (environment, setting, method, seed) → learning curve, final score.
+
+Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
+
+- ``bc``: the (scarce) expert data only;
+- ``nbcu``: the union, every weight 1;
+- ``iswbc``: the union with :class:`~lightning_iswbc.DiscriminatorCallback`, joint schedule,
+  interpolate gradient penalty (the published MuJoCo protocol);
+- ``oracle``: BC on the expert data plus the clean part of the supplementary data;
+- ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
+  ``DWBCCallback`` when the installed package has them.
+
+Run one by hand::
+
+    python -m recipes.mujoco.train --env Hopper-v5 --setting noisy_expert --method iswbc --steps 20000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, RandomSampler
+
+import lightning_iswbc.callbacks as iswbc_callbacks
+from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union
+from recipes.mujoco.data import OfflineData, ensure_minari, load_hdf5, load_minari, make_setting
+from recipes.mujoco.experts import EXPERT_DIR, load_expert
+from recipes.mujoco.policy import EvalCallback, PolicyModule
+
+METHODS = ("bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc")
+
+
+@dataclass
+class Config:
+    """Everything one run depends on.
+
+    Attributes:
+        env: Gymnasium MuJoCo task, e.g. ``Hopper-v5``.
+        setting: ``noisy_expert``, ``expert_random`` or ``expert``.
+        method: one of :data:`METHODS`.
+        seed: seed of the networks, the data corruption and the batches.
+        steps: policy gradient steps.
+        batch_size: samples per policy step (and per discriminator step).
+        lr: Adam learning rate of the policy (the published 3e-4; see the README's
+            calibration notes).
+        eval_every: training steps between evaluations.
+        eval_episodes: episodes per evaluation (seeded 2021 + i, the same every time).
+        final_evals: the final score is the mean of the last this many evaluations.
+        subsample: keep every n-th step of the single expert trajectory (GAIL protocol).
+        gp_coef: ISW-BC's interpolate gradient penalty coefficient (published code: 1).
+        data: ``minari`` (our generated datasets, or public ones by ID with
+            ``expert_source``/``random_source``) or a path prefix ``X`` with ``X_expert.hdf5``
+            and ``X_random.hdf5`` in D4RL layout.
+        expert_source: Minari dataset ID of the expert trajectories (default: ours).
+        random_source: Minari dataset ID of the random trajectories (default: ours).
+        expert_dir: folder of the expert ``.npz`` files (normalised score anchors).
+        threads: torch threads of this process.
+    """
+
+    env: str = "Hopper-v5"
+    setting: str = "noisy_expert"
+    method: str = "iswbc"
+    seed: int = 0
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 3e-4
+    eval_every: int = 5_000
+    eval_episodes: int = 10
+    final_evals: int = 3
+    subsample: int = 20
+    gp_coef: float = 1.0
+    data: str = "minari"
+    expert_source: str = ""
+    random_source: str = ""
+    expert_dir: str = str(EXPERT_DIR)
+    threads: int = 1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def load_data(cfg: Config) -> OfflineData:
+    """The run's tensors, built from Minari datasets or D4RL-style HDF5 files."""
+    if cfg.data == "minari":
+        eid, rid = cfg.expert_source, cfg.random_source
+        if not (eid and rid):
+            eid, rid = ensure_minari(cfg.env, expert_dir=cfg.expert_dir)
+        expert, rand = load_minari(eid), load_minari(rid)
+    else:
+        expert, rand = load_hdf5(f"{cfg.data}_expert.hdf5"), load_hdf5(f"{cfg.data}_random.hdf5")
+    return make_setting(cfg.setting, expert, rand, subsample=cfg.subsample, seed=cfg.seed)
+
+
+def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, list[L.Callback]]:
+    """The module, the loader and the weighting callback(s) of ``cfg.method``."""
+    if cfg.method not in METHODS:
+        raise ValueError(f"`method` should be one of {METHODS}, got {cfg.method!r}")
+    obs_dim, act_dim = data.expert["obs"].shape[1], data.expert["action"].shape[1]
+    module = PolicyModule(obs_dim, act_dim, data.obs_mean, data.obs_std, lr=cfg.lr)
+    callbacks: list[L.Callback] = []
+    if cfg.method == "bc":
+        train_set = TensorDictDataset(data.expert)
+    elif cfg.method == "oracle":
+        train_set = TensorDictDataset(data.oracle_expert())
+    else:
+        train_set = make_union(data.expert, data.supplementary, is_corrupted=data.is_corrupted)
+        if cfg.method == "iswbc":
+            callbacks.append(DiscriminatorCallback(
+                data.expert, train_set, schedule="joint", gradient_penalty="interpolates",
+                gp_coef=cfg.gp_coef, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
+        elif cfg.method in ("demodice", "dwbc"):
+            name = {"demodice": "DemoDICECallback", "dwbc": "DWBCCallback"}[cfg.method]
+            cls = getattr(iswbc_callbacks, name, None)
+            if cls is None:
+                raise NotImplementedError(f"this lightning_iswbc has no {name} yet; use bc, nbcu, iswbc or oracle")
+            callbacks.append(cls(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
+    # One "epoch" = one evaluation interval: epoch-end work (full-union weight refresh,
+    # metrics) then runs once per evaluation instead of every len(union)/batch steps.
+    g = torch.Generator().manual_seed(cfg.seed)
+    sampler = RandomSampler(train_set, replacement=True, num_samples=cfg.eval_every * cfg.batch_size, generator=g)
+    loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, collate_fn=batch_collate)
+    return module, loader, callbacks
+
+
+def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
+    """Train and evaluate one configuration; returns the result row plus curves and weights."""
+    torch.set_num_threads(cfg.threads)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    data = load_data(cfg)
+    module, loader, callbacks = build(cfg, data)
+    evaluator = EvalCallback(cfg.env, cfg.eval_every, cfg.eval_episodes)
+    trainer = L.Trainer(max_steps=cfg.steps, callbacks=[*callbacks, evaluator], logger=False,
+                        enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
+                        accelerator="cpu", devices=1, num_sanity_val_steps=0)
+    t0 = time.perf_counter()
+    trainer.fit(module, loader)
+    wall = time.perf_counter() - t0
+    eval_time = getattr(evaluator, "eval_seconds", 0.0)
+    expert = load_expert(cfg.env, cfg.expert_dir)
+    final = float(np.mean([r for _, r, _ in evaluator.history[-cfg.final_evals :]]))
+    norm = (final - expert.random_return) / (expert.mean_return - expert.random_return)
+    out: dict[str, Any] = {
+        "env": cfg.env, "setting": cfg.setting, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
+        "return": final, "normalized_score": norm, "wall_s": wall,
+        "train_steps_per_s": cfg.steps / max(wall - eval_time, 1e-9),
+        "n_expert": len(data.expert["obs"]), "n_supplementary": len(data.supplementary["obs"]),
+        "curve": [(s, r) for s, r, _ in evaluator.history],
+    }
+    weighting = [c for c in callbacks if hasattr(c, "weights")]
+    if weighting and weighting[0].weights is not None:
+        cb = weighting[0]
+        w = cb.weights
+        u = loader.dataset
+        out["weights"] = {"expert": w[u.is_expert].tolist(),
+                          "clean": w[~u.is_expert & ~u.is_corrupted].tolist(),
+                          "corrupted": w[u.is_corrupted].tolist()}
+        out.update({k.replace("/", "_"): v for k, v in cb.weight_metrics().items()})
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in fields(Config):
+        if f.name != "extra":
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+    p.add_argument("--out", type=Path, default=None, help="write the run's JSON here")
+    args = vars(p.parse_args())
+    out_path = args.pop("out")
+    res = run(Config(**args), progress=True)
+    print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "weights")}, indent=1))
+    if out_path:
+        out_path.write_text(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
