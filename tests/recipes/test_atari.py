@@ -145,3 +145,61 @@ def test_split_batch_sampler_is_even_and_deterministic():
         SplitBatchSampler([(0, 1), (1, 2)], batch_size=1, num_batches=1)
     with pytest.raises(ValueError, match="stop > start"):
         SplitBatchSampler([(3, 3)], batch_size=1, num_batches=1)
+
+
+def test_policy_normalises_uint8_and_exposes_features():
+    from recipes.atari.train import AtariPolicy
+
+    torch.manual_seed(0)
+    pol = AtariPolicy(num_actions=6)
+    obs = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    assert pol.features(obs).shape == (3, 512)
+    assert torch.allclose(pol(obs), pol(obs.float()))  # /255 happens inside, whatever the dtype
+    batch = {"obs": obs, "action": torch.tensor([0, 5, 2])}
+    lp = pol.log_prob(batch)
+    assert lp.shape == (3,) and (lp < 0).all()
+    loss = pol.training_step({**batch, "weight": torch.tensor([0.0, 0.0, 2.0])}, 0)
+    assert torch.allclose(loss, -2 * lp[2] / 3)
+
+
+def test_unknown_method_and_missing_baseline(replay_dir):
+    from recipes.atari.train import Config, run, weighting_callback
+
+    with pytest.raises(ValueError, match="`method` should be one of"):
+        run(Config(data_dir=str(replay_dir), method="gail"))
+    import lightning_iswbc.callbacks as cbs
+
+    data = load_setting(str(replay_dir), first=20, num_actions=9)
+    if not hasattr(cbs, "DWBCCallback"):
+        with pytest.raises(ValueError, match="DWBCCallback"):
+            weighting_callback(Config(method="dwbc"), data)
+
+
+def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
+    pytest.importorskip("ale_py")
+    pytest.importorskip("cv2")
+    game = tmp_path / "data" / "MsPacman"
+    for c in (45, 46, 47, 48, 49):
+        _write(game, c, 30, terminal_at=(12,))
+    json.dump({"random": {"mean": 100.0}, "ckpt49": {"mean": 1100.0}}, open(game / "scores.json", "w"))
+    out = tmp_path / "out"
+    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc", "--seeds", "0",
+            "--steps", "2", "--batch-size", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
+            "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
+    proc = subprocess.run([sys.executable, "-m", "recipes.atari.benchmark", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import csv
+
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [(r["method"], r["setting"]) for r in rows] == [("bc", "noisy_expert"), ("iswbc", "noisy_expert")]
+    assert float(rows[1]["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in rows[1]
+    table = (out / "results.md").read_text()
+    assert "| noisy_expert | iswbc |" in table and "| | Expert | 1100 |" in table
+    assert (out / "MsPacman_noisy_expert.png").exists()
+    # A second call finds every row done and trains nothing.
+    from recipes.atari import benchmark
+
+    mtime = os.path.getmtime(out / "results.csv")
+    benchmark.main(args)
+    assert os.path.getmtime(out / "results.csv") == mtime
