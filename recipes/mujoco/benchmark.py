@@ -1,0 +1,212 @@
+"""The grid: environments × settings × methods × seeds, one process per run.
+
+::
+
+    python -m recipes.mujoco.benchmark --envs Hopper-v5 --settings noisy_expert \\
+        --methods bc,nbcu,iswbc,oracle --seeds 0,1 --steps 50000 --out runs/mujoco --jobs 2
+
+Writes into ``--out``: ``runs/<env>_<setting>_<method>_s<seed>.json`` (one per finished
+run, written atomically by the run's own process), ``results.csv`` (one row per run),
+``results.md`` (mean ± std per cell), ``curves.png`` (learning curves) and
+``weights.png`` (weight histograms: expert / clean supplementary / corrupted
+supplementary). Resumable: a run whose JSON exists is skipped, so a killed grid
+continues where it stopped and several grids may share one ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import os
+import sys
+from collections import defaultdict
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recipes.mujoco.train import METHODS, Config
+
+COLUMNS = ["env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s",
+           "train_steps_per_s", "n_expert", "n_supplementary", "weights_ess", "weights_mean_clean",
+           "weights_mean_corrupted", "weights_auc_clean_vs_corrupted"]
+
+#: The paper's raw returns (Table 2: noisy expert; Table 5: expert & random; BC is the
+#: same run in both) and its random/expert anchors, to print beside ours.
+PAPER_ANCHORS = {"Ant-v5": (-326, 5229), "HalfCheetah-v5": (-280, 11115), "Hopper-v5": (-20, 3589),
+                 "Walker2d-v5": (2, 5082)}
+_BC = {"Ant-v5": 1759, "HalfCheetah-v5": 931, "Hopper-v5": 2468, "Walker2d-v5": 1738}
+PAPER = {
+    "noisy_expert": {"nbcu": (3259, 5561, 558, 518), "demodice": (2523, 6020, 1990, 1685),
+                     "dwbc": (3270, 5688, 3317, 1985), "iswbc": (3075, 9284, 2624, 2859)},
+    "expert_random": {"nbcu": (4316, -14, 3401, 1189), "demodice": (4097, 7401, 3556, 4451),
+                      "dwbc": (3447, 5307, 3286, 1451), "iswbc": (4467, 8697, 3584, 4528)},
+}
+
+
+def paper_cell(env: str, setting: str, method: str) -> str:
+    """``return (normalised %)`` from the paper, or '' where it has no such cell."""
+    envs = ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
+    if env not in envs or setting not in PAPER:
+        return ""
+    ret = _BC[env] if method == "bc" else PAPER[setting].get(method, (None,) * 4)[envs.index(env)]
+    if ret is None:
+        return ""
+    lo, hi = PAPER_ANCHORS[env]
+    return f"{ret} ({100 * (ret - lo) / (hi - lo):.0f}%)"
+
+
+def run_path(out: Path, cfg: Config) -> Path:
+    return out / "runs" / f"{cfg.env}_{cfg.setting}_{cfg.method}_s{cfg.seed}.json"
+
+
+def _worker(cfg_dict: dict[str, Any], path: str) -> str:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from recipes.mujoco.train import run
+
+    res = run(Config(**cfg_dict))
+    tmp = Path(path + ".tmp")
+    tmp.write_text(json.dumps(res))
+    tmp.replace(path)  # atomic: a half-written run never counts as done
+    return f"{cfg_dict['env']} {cfg_dict['setting']} {cfg_dict['method']} s{cfg_dict['seed']}: " \
+           f"return {res['return']:.0f} ({100 * res['normalized_score']:.0f}%), {res['train_steps_per_s']:.0f} steps/s"
+
+
+def load_results(out: Path) -> list[dict[str, Any]]:
+    return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
+
+
+def write_csv(out: Path, results: list[dict[str, Any]]) -> None:
+    with open(out / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in results:
+            w.writerow({k: r.get(k, "") for k in COLUMNS})
+
+
+def table(results: list[dict[str, Any]]) -> str:
+    """Markdown: normalised score (%) mean ± std over seeds, one row per method per cell."""
+    cells: dict[tuple, list[dict]] = defaultdict(list)
+    for r in results:
+        cells[(r["env"], r["setting"], r["steps"], r["method"])].append(r)
+    lines = ["| env | setting | steps | method | seeds | return | normalised (%) | paper: return (norm.) | steps/s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    order = {m: i for i, m in enumerate(METHODS)}
+    for (env, setting, steps, method), rs in sorted(cells.items(), key=lambda kv: (*kv[0][:3], order[kv[0][3]])):
+        ret = np.array([r["return"] for r in rs])
+        ns = 100 * np.array([r["normalized_score"] for r in rs])
+        sps = np.mean([r["train_steps_per_s"] for r in rs])
+        lines.append(f"| {env} | {setting} | {steps} | {method} | {len(rs)} | {ret.mean():.0f} ± {ret.std():.0f} | "
+                     f"{ns.mean():.1f} ± {ns.std():.1f} | {paper_cell(env, setting, method)} | {sps:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plots(out: Path, results: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in results:
+        groups[(r["env"], r["setting"])].append(r)
+    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 3.5), squeeze=False)
+    for ax, ((env, setting), rs) in zip(axes[0], sorted(groups.items())):
+        by_method: dict[str, list] = defaultdict(list)
+        for r in rs:
+            by_method[r["method"]].append(np.array(r["curve"], dtype=float))
+        for m, curves in sorted(by_method.items()):
+            n = min(len(c) for c in curves)
+            c = np.stack([c[:n] for c in curves])
+            mean, std = c[:, :, 1].mean(0), c[:, :, 1].std(0)
+            ax.plot(c[0, :, 0], mean, label=m)
+            ax.fill_between(c[0, :, 0], mean - std, mean + std, alpha=0.2)
+        ax.set(title=f"{env} {setting}", xlabel="training steps", ylabel="return")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=100)
+    plt.close(fig)
+    weighted = [r for r in results if "weights" in r]
+    if not weighted:
+        return
+    fig, axes = plt.subplots(1, len(weighted[:6]), figsize=(4 * len(weighted[:6]), 3), squeeze=False)
+    for ax, r in zip(axes[0], weighted[:6]):
+        for part in ("expert", "clean", "corrupted"):
+            w = np.asarray(r["weights"][part])
+            if len(w):
+                ax.hist(np.log10(np.maximum(w, 1e-6)), bins=40, alpha=0.5, density=True, label=part)
+        ax.set(title=f"{r['method']} {r['setting']} s{r['seed']}", xlabel="log10 weight")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "weights.png", dpi=100)
+    plt.close(fig)
+
+
+def report(out: Path) -> str:
+    results = load_results(out)
+    write_csv(out, results)
+    md = table(results)
+    (out / "results.md").write_text(md)
+    if results:
+        plots(out, results)
+    return md
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", default="Hopper-v5")
+    p.add_argument("--settings", default="noisy_expert")
+    p.add_argument("--methods", default="bc,nbcu,iswbc,oracle")
+    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--steps", type=int, default=20_000)
+    p.add_argument("--eval-every", type=int, default=5_000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--final-evals", type=int, default=3)
+    p.add_argument("--subsample", type=int, default=20)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--expert-dir", default=Config.expert_dir)
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    for m in args.methods.split(","):
+        if m not in METHODS:
+            p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    (args.out / "runs").mkdir(parents=True, exist_ok=True)
+    # Datasets live with the results unless the user points Minari elsewhere.
+    os.environ.setdefault("MINARI_DATASETS_PATH", str((args.out / "minari").absolute()))
+    base = Config(steps=args.steps, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                  final_evals=args.final_evals, subsample=args.subsample, lr=args.lr, expert_dir=args.expert_dir)
+    todo = []
+    for env in args.envs.split(","):
+        for setting in args.settings.split(","):
+            for method in args.methods.split(","):
+                for seed in (int(s) for s in args.seeds.split(",")):
+                    cfg = replace(base, env=env, setting=setting, method=method, seed=seed)
+                    if not run_path(args.out, cfg).exists():
+                        todo.append(cfg)
+    print(f"{len(todo)} runs to do ({args.jobs} at a time)", flush=True)
+    if todo:
+        from recipes.mujoco.data import ensure_minari
+
+        for env in args.envs.split(","):  # once, before the workers race for it
+            ensure_minari(env, expert_dir=args.expert_dir)
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
+            jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)))) for c in todo]
+            failed = 0
+            for c, j in zip(todo, jobs):
+                try:
+                    print(j.get(), flush=True)
+                except Exception as err:  # report and go on: one broken cell should not lose the grid
+                    failed += 1
+                    print(f"{c.env} {c.setting} {c.method} s{c.seed}: FAILED {type(err).__name__}: {err}", flush=True)
+    print(report(args.out))
+    if todo and failed:
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
