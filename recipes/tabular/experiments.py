@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +19,7 @@ from recipes.tabular.learners import (
     action_onehot_features,
     bc_policy,
     fit_linear_discriminator,
-    linear_discriminator_weights,
+    linear_discriminator_logits,
     mle_policy,
     nbcu_policy,
     tabular_discriminator_weights,
@@ -29,6 +30,7 @@ from recipes.tabular.mdp import (
     cliff_mdp,
     deterministic_policy,
     evaluate,
+    evaluate_batch,
     occupancy,
     standard_imitation_mdp,
     uniform_policy,
@@ -70,8 +72,9 @@ class Setting:
     def population_union_policy(self, eta: float) -> np.ndarray:
         """``pi^mix`` of Eq. (10): the policy NBCU converges to as ``N_tot -> inf``."""
         corrupt = (1.0 - eta) * (1.0 - self.eta_clean) if self.name == "poison" else 1.0 - eta
-        return mixture_policy(self.mdp, [self.expert, self.behaviour], [1.0 - corrupt, corrupt],
-                              same_states=self.name == "poison")
+        return mixture_policy(
+            self.mdp, [self.expert, self.behaviour], [1.0 - corrupt, corrupt], same_states=self.name == "poison"
+        )
 
 
 def mixture_policy(
@@ -84,9 +87,9 @@ def mixture_policy(
     """
     if same_states:
         d_state = occupancy(mdp, policies[0]).sum(-1, keepdims=True)
-        d_mix = sum(p * d_state * pi for p, pi in zip(probs, policies))
+        d_mix = sum(p * d_state * pi for p, pi in zip(probs, policies, strict=True))
     else:
-        d_mix = sum(p * occupancy(mdp, pi) for p, pi in zip(probs, policies))
+        d_mix = sum(p * occupancy(mdp, pi) for p, pi in zip(probs, policies, strict=True))
     return mle_policy(d_mix)
 
 
@@ -107,22 +110,24 @@ def make_setting(name: str, num_states: int, num_actions: int, horizon: int, eta
     raise ValueError(f"setting should be 'prop1' or 'poison', got {name!r}")
 
 
-def _learn(data: CountData, features: np.ndarray, delta: float, l2: float, positive: np.ndarray):
+def _learn(
+    data: CountData, features: np.ndarray, delta: float, l2: float, positive: np.ndarray
+) -> tuple[list[np.ndarray], float, list[bool]]:
     """The four policies on one data set, plus the Proposition 2 and Theorem 3 diagnostics."""
     theta = fit_linear_discriminator(data, features, l2=l2)
-    weights = linear_discriminator_weights(theta, features)
+    logits = linear_discriminator_logits(theta, features)
+    weights = np.exp(logits)
     bc = bc_policy(data)
     policies = [bc, nbcu_policy(data), weighted_bc_policy(data, weights, 0.0), weighted_bc_policy(data, weights, delta)]
     prop2 = float(np.abs(weighted_bc_policy(data, tabular_discriminator_weights(data), 0.0) - bc).max())
     # Delta_h(theta*) > 0 on the pairs present at step h: the learned discriminator ranks
     # every expert-style pair above every other one, which is what Theorem 3 concludes.
-    logits = np.log(weights)
     present = data.union > 0
-    separated = []
+    separated: list[bool] = []
     for h in range(data.union.shape[0]):
         pos, neg = logits[h][present[h] & positive[h]], logits[h][present[h] & ~positive[h]]
         if pos.size and neg.size:
-            separated.append(pos.min() > neg.max())
+            separated.append(bool(pos.min() > neg.max()))
     return policies, prop2, separated
 
 
@@ -134,7 +139,7 @@ def monte_carlo(
     delta: float,
     seed: int = 0,
     l2: float = DEFAULT_L2,
-) -> list[dict[str, float]]:
+) -> list[dict[str, Any]]:
     """Mean imitation gap ``V(pi^E) - V(pi)`` per learner over ``replicates`` data sets.
 
     Returns:
@@ -152,20 +157,30 @@ def monte_carlo(
     features = action_onehot_features(mdp.num_states, mdp.num_actions)
     positive = expert_style_mask(occupancy(mdp, setting.expert), setting.expert)
     v_expert = evaluate(mdp, setting.expert)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for i, eta in enumerate(etas):
         limit = v_expert - evaluate(mdp, setting.population_union_policy(eta))
         for j, num_total in enumerate(num_totals):
-            batch, prop2, separated, n_expert = [], 0.0, [], []
+            batch: list[list[np.ndarray]] = []
+            separated: list[bool] = []
+            n_expert: list[int] = []
+            prop2 = 0.0
             for r in range(replicates):
                 data = setting.sample(eta, num_total, np.random.default_rng([seed, i, j, r]))
                 policies, p2, sep = _learn(data, features, delta, l2, positive)
                 batch.append(policies)
-                prop2, separated, n_expert = max(prop2, p2), separated + sep, n_expert + [data.num_expert]
-            gaps = v_expert - evaluate(mdp, np.asarray(batch).reshape(-1, *setting.expert.shape))
+                prop2 = max(prop2, p2)
+                separated += sep
+                n_expert.append(data.num_expert)
+            gaps = v_expert - evaluate_batch(mdp, np.asarray(batch).reshape(-1, *setting.expert.shape))
             gaps = gaps.reshape(replicates, len(LEARNERS))
-            row = {"setting": setting.name, "eta": float(eta), "N_tot": int(num_total),
-                   "N_E_mean": float(np.mean(n_expert)), "ref/nbcu_limit": float(limit)}
+            row: dict[str, Any] = {
+                "setting": setting.name,
+                "eta": float(eta),
+                "N_tot": int(num_total),
+                "N_E_mean": float(np.mean(n_expert)),
+                "ref/nbcu_limit": float(limit),
+            }
             for k, name in enumerate(LEARNERS):
                 row[f"gap/{name}"] = float(gaps[:, k].mean())
                 row[f"se/{name}"] = float(gaps[:, k].std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0
@@ -177,7 +192,7 @@ def monte_carlo(
 
 def bc_shape(
     sizes: Sequence[tuple[int, int]], num_experts: Sequence[int], num_actions: int, replicates: int, seed: int = 0
-) -> list[dict[str, float]]:
+) -> list[dict[str, Any]]:
     """BC's gap on the cliff MDP against ``N_E`` for several ``(|S|, H)`` (Theorem 1).
 
     All trajectories are expert ones (``eta = 1``), so ``|D^E| = N_E`` exactly.
@@ -186,19 +201,28 @@ def bc_shape(
         Rows with ``gap``, ``se``, the bound ``min(H, 4|S|H^2 / (9 N_E))`` of Appendix C.1
         and ``gap_scaled = gap * N_E / (|S| H^2)``, which Theorem 1 says stays bounded.
     """
-    rows = []
+    rows: list[dict[str, Any]] = []
     for i, (num_states, horizon) in enumerate(sizes):
-        setting = make_setting("prop1", num_states, num_actions, horizon)  # for its expert policy shape
         mdp = cliff_mdp(num_states, num_actions, horizon)
-        expert = setting.expert
+        expert = deterministic_policy(mdp, 0)
         v_expert = evaluate(mdp, expert)
         for j, n in enumerate(num_experts):
-            policies = [bc_policy(sample_assumption1(mdp, expert, expert, 1.0, n, np.random.default_rng([seed, 7, i, j, r])))
-                        for r in range(replicates)]
-            gaps = v_expert - evaluate(mdp, np.asarray(policies))
+            draws = (
+                sample_assumption1(mdp, expert, expert, 1.0, n, np.random.default_rng([seed, 7, i, j, r]))
+                for r in range(replicates)
+            )
+            policies = [bc_policy(data) for data in draws]
+            gaps = v_expert - evaluate_batch(mdp, np.asarray(policies))
             gap = float(gaps.mean())
-            rows.append({"S": num_states, "H": horizon, "N_E": int(n), "gap": gap,
-                         "se": float(gaps.std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0,
-                         "bound": float(min(horizon, 4 * num_states * horizon**2 / (9 * n))),
-                         "gap_scaled": gap * n / (num_states * horizon**2)})
+            rows.append(
+                {
+                    "S": num_states,
+                    "H": horizon,
+                    "N_E": int(n),
+                    "gap": gap,
+                    "se": float(gaps.std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0,
+                    "bound": float(min(horizon, 4 * num_states * horizon**2 / (9 * n))),
+                    "gap_scaled": gap * n / (num_states * horizon**2),
+                }
+            )
     return rows

@@ -32,6 +32,7 @@ __all__ = [
     "bc_policy",
     "fit_linear_discriminator",
     "isw_bc_policy",
+    "linear_discriminator_logits",
     "linear_discriminator_loss",
     "linear_discriminator_weights",
     "mle_policy",
@@ -215,11 +216,16 @@ def fit_linear_discriminator(
     return result.x.reshape(horizon, dim)
 
 
-def linear_discriminator_weights(theta: np.ndarray, features: np.ndarray) -> np.ndarray:
-    """``w_h(s, a) = c/(1-c) = exp(<phi_h(s, a), theta_h>)``, shape ``(H, S, A)``."""
+def linear_discriminator_logits(theta: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """``<phi_h(s, a), theta_h>``, shape ``(H, S, A)``; high means "expert"."""
     horizon = theta.shape[0]
     phi = features if features.ndim == 4 else np.broadcast_to(features[None], (horizon, *features.shape))
-    return np.exp(np.einsum("hsad,hd->hsa", phi, theta))
+    return np.einsum("hsad,hd->hsa", phi, theta)
+
+
+def linear_discriminator_weights(theta: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """``w_h(s, a) = c/(1-c) = exp(<phi_h(s, a), theta_h>)``, shape ``(H, S, A)``."""
+    return np.exp(linear_discriminator_logits(theta, features))
 
 
 def isw_bc_policy(

@@ -23,6 +23,7 @@ __all__ = [
     "cliff_mdp",
     "deterministic_policy",
     "evaluate",
+    "evaluate_batch",
     "occupancy",
     "random_mdp",
     "sample_trajectories",
@@ -120,23 +121,28 @@ def evaluate(mdp: TabularMDP, policy: np.ndarray) -> float:
     """Exact value ``V(pi)`` by backward dynamic programming (Bellman evaluation).
 
     ``Q_h = r_h + P_h V_{h+1}`` and ``V_h(s) = sum_a pi_h(a|s) Q_h(s, a)``, ``V_{H} = 0``.
-    A leading batch axis on ``policy`` is allowed: ``(B, H, S, A)`` gives ``(B,)``.
 
     Example:
         >>> mdp = standard_imitation_mdp(num_states=3, num_actions=2, horizon=5)
         >>> evaluate(mdp, deterministic_policy(mdp, 0)), evaluate(mdp, uniform_policy(mdp))
         (5.0, 2.5)
     """
-    batched = policy.ndim == 4
-    pol = policy if batched else policy[None]
-    for p in pol[:1]:
-        mdp.check_policy(p)
-    value = np.zeros((pol.shape[0], mdp.num_states))
+    mdp.check_policy(policy)
+    return float(evaluate_batch(mdp, policy[None])[0])
+
+
+def evaluate_batch(mdp: TabularMDP, policies: np.ndarray) -> np.ndarray:
+    """:func:`evaluate` for a ``(B, H, S, A)`` stack of policies, giving ``(B,)`` values."""
+    shape = (mdp.horizon, mdp.num_states, mdp.num_actions)
+    if policies.ndim != 4 or policies.shape[1:] != shape:
+        raise ValueError(f"`policies` should have shape (B, {', '.join(map(str, shape))}), got {policies.shape}")
+    if np.any(policies < -_ATOL) or not np.allclose(policies.sum(-1), 1.0, atol=1e-6):
+        raise ValueError("every `policies[b, h, s]` should be a distribution over actions")
+    value = np.zeros((policies.shape[0], mdp.num_states))
     for h in reversed(range(mdp.horizon)):
         q = mdp.rewards[h][None] + np.einsum("sat,bt->bsa", mdp.transitions[h], value)
-        value = np.einsum("bsa,bsa->bs", pol[:, h], q)
-    out = value @ mdp.initial
-    return out if batched else float(out[0])
+        value = np.einsum("bsa,bsa->bs", policies[:, h], q)
+    return value @ mdp.initial
 
 
 def occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:

@@ -56,15 +56,24 @@ class Config:
     actions_poison: int = 3
     eta_clean: float = 0.5
     delta: float = 0.1
-    shape_sizes: tuple[tuple[int, int], ...] = field(
-        default=((5, 10), (10, 10), (20, 10), (40, 10), (10, 5), (10, 20)))
+    shape_sizes: tuple[tuple[int, int], ...] = field(default=((5, 10), (10, 10), (20, 10), (40, 10), (10, 5), (10, 20)))
     shape_num_experts: tuple[int, ...] = (1, 2, 5, 10, 20, 50, 100, 200, 500)
     shape_replicates: int = 200
 
 
-QUICK = dict(replicates=4, etas=(0.2, 0.8), num_totals=(5, 50), num_states=4, horizon=3,
-             shape_sizes=((4, 3),), shape_num_experts=(1, 10), shape_replicates=4)
-"""Overrides of ``--quick``: every code path, seconds of work."""
+def quick(config: Config) -> Config:
+    """The ``--quick`` sizes: every code path, seconds of work."""
+    return replace(
+        config,
+        replicates=4,
+        etas=(0.2, 0.8),
+        num_totals=(5, 50),
+        num_states=4,
+        horizon=3,
+        shape_sizes=((4, 3),),
+        shape_num_experts=(1, 10),
+        shape_replicates=4,
+    )
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -74,6 +83,11 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
+def _f(x: float, digits: int = 3) -> str:
+    """Fixed-point text without a "-0.000" for round-off below zero (a gap of -1e-15)."""
+    return f"{round(x, digits) + 0.0:.{digits}f}"
+
+
 def _markdown(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
@@ -81,24 +95,44 @@ def _markdown(header: list[str], rows: list[list[str]]) -> str:
 
 def example1_table() -> str:
     """Example 1 (Appendix D.5): computed values beside the paper's."""
-    rows = [[name, f"{ours:.4f}", f"{paper:.3f}", f"{ours - paper:+.4f}"] for name, ours, paper in example1_rows(example1())]
+    rows = [
+        [name, f"{ours:.4f}", f"{paper:.3f}", f"{ours - paper:+.4f}"] for name, ours, paper in example1_rows(example1())
+    ]
     return _markdown(["quantity", "computed", "paper", "difference"], rows)
 
 
 def monte_carlo_table(rows: list[dict]) -> str:
     """Mean gap ± standard error per learner, with NBCU's population limit."""
     header = ["setting", "eta", "N_tot", "mean N_E", *LEARNERS, "NBCU limit", "Delta(theta*)>0", "Prop 2 |diff|"]
-    body = [[r["setting"], f"{r['eta']:.1f}", str(r["N_tot"]), f"{r['N_E_mean']:.1f}",
-             *[f"{r[f'gap/{n}']:.3f} ± {r[f'se/{n}']:.3f}" for n in LEARNERS],
-             f"{r['ref/nbcu_limit']:.3f}", f"{r['disc/margin_positive']:.2f}", f"{r['check/prop2_max_abs']:.1e}"]
-            for r in rows]
+    body = [
+        [
+            r["setting"],
+            f"{r['eta']:.1f}",
+            str(r["N_tot"]),
+            f"{r['N_E_mean']:.1f}",
+            *[f"{_f(r[f'gap/{n}'])} ± {_f(r[f'se/{n}'])}" for n in LEARNERS],
+            _f(r["ref/nbcu_limit"]),
+            f"{r['disc/margin_positive']:.2f}",
+            f"{r['check/prop2_max_abs']:.1e}",
+        ]
+        for r in rows
+    ]
     return _markdown(header, body)
 
 
 def bc_shape_table(rows: list[dict]) -> str:
     """BC on the cliff MDP: gap, the Appendix C.1 bound and ``gap * N_E / (|S| H^2)``."""
-    body = [[str(r["S"]), str(r["H"]), str(r["N_E"]), f"{r['gap']:.3f} ± {r['se']:.3f}", f"{r['bound']:.3f}",
-             f"{r['gap_scaled']:.4f}"] for r in rows]
+    body = [
+        [
+            str(r["S"]),
+            str(r["H"]),
+            str(r["N_E"]),
+            f"{_f(r['gap'])} ± {_f(r['se'])}",
+            _f(r["bound"]),
+            _f(r["gap_scaled"], 4),
+        ]
+        for r in rows
+    ]
     return _markdown(["|S|", "H", "N_E", "BC gap", "min(H, 4|S|H²/(9N_E))", "gap·N_E/(|S|H²)"], body)
 
 
@@ -109,12 +143,19 @@ def plot_gap_vs_n(rows: list[dict], setting: str, path: Path) -> None:
     rows = [r for r in rows if r["setting"] == setting]
     etas = sorted({r["eta"] for r in rows})
     fig, axes = plt.subplots(1, len(etas), figsize=(3.2 * len(etas), 3.0), sharey=True, squeeze=False)
-    for ax, eta in zip(axes[0], etas):
+    for ax, eta in zip(axes[0], etas, strict=True):
         sub = [r for r in rows if r["eta"] == eta]
         n = [r["N_tot"] for r in sub]
         for name in LEARNERS:
-            ax.errorbar(n, [r[f"gap/{name}"] for r in sub], yerr=[r[f"se/{name}"] for r in sub], label=name,
-                        marker="o", ms=3, capsize=2)
+            ax.errorbar(
+                n,
+                [r[f"gap/{name}"] for r in sub],
+                yerr=[r[f"se/{name}"] for r in sub],
+                label=name,
+                marker="o",
+                ms=3,
+                capsize=2,
+            )
         ax.axhline(sub[0]["ref/nbcu_limit"], color="grey", ls="--", lw=1, label="NBCU limit V(πE)−V(πmix)")
         ax.set_xscale("log")
         ax.set_title(f"{setting}, η = {eta}")
@@ -137,10 +178,21 @@ def plot_nbcu_limit(rows: list[dict], path: Path) -> None:
             continue
         n_max = max(r["N_tot"] for r in sub)
         sub = [r for r in sub if r["N_tot"] == n_max]
-        ax.errorbar([r["eta"] for r in sub], [r["gap/NBCU"] for r in sub], yerr=[r["se/NBCU"] for r in sub],
-                    marker=marker, ls="none", label=f"NBCU, {setting}, N_tot={n_max}")
-        ax.plot([r["eta"] for r in sub], [r["ref/nbcu_limit"] for r in sub], ls="--", lw=1,
-                label=f"population limit, {setting}")
+        ax.errorbar(
+            [r["eta"] for r in sub],
+            [r["gap/NBCU"] for r in sub],
+            yerr=[r["se/NBCU"] for r in sub],
+            marker=marker,
+            ls="none",
+            label=f"NBCU, {setting}, N_tot={n_max}",
+        )
+        ax.plot(
+            [r["eta"] for r in sub],
+            [r["ref/nbcu_limit"] for r in sub],
+            ls="--",
+            lw=1,
+            label=f"population limit, {setting}",
+        )
     ax.set_xlabel("η")
     ax.set_ylabel("imitation gap")
     ax.legend(fontsize=7)
@@ -162,7 +214,8 @@ def plot_bc_shape(rows: list[dict], path: Path) -> None:
         left.plot(n, [r["bound"] for r in sub], ls=":", color=line.get_color(), lw=1)
         right.plot(n / s, [r["gap_scaled"] for r in sub], marker="o", ms=3, label=f"|S|={s}, H={h}")
     right.axhline(4 / 9, color="grey", ls="--", lw=1, label="4/9 (Appendix C.1 constant)")
-    left.set(xscale="log", yscale="log", xlabel="N_E", ylabel="BC gap (dotted: bound)")
+    left.set(xscale="log", yscale="log", xlabel="N_E", ylabel="BC gap (zeros drawn at 1e-4)")
+    left.set_title("solid: Monte Carlo, dotted: min(H, 4|S|H²/(9N_E))", fontsize=7)
     right.set(xscale="log", xlabel="N_E / |S|", ylabel="gap · N_E / (|S| H²)")
     right.legend(fontsize=6)
     fig.tight_layout()
@@ -176,15 +229,17 @@ def main(config: Config) -> dict[str, list[dict]]:
     config.out.mkdir(parents=True, exist_ok=True)
     ex1 = example1_table()
     print("Example 1 (Appendix D.5), computed beside the paper:\n" + ex1 + "\n", flush=True)
-    _write_csv(config.out / "example1.csv",
-               [dict(quantity=n, computed=c, paper=p) for n, c, p in example1_rows(example1())])
+    _write_csv(
+        config.out / "example1.csv", [dict(quantity=n, computed=c, paper=p) for n, c, p in example1_rows(example1())]
+    )
 
     rows = []
     for name, actions in (("prop1", config.actions_prop1), ("poison", config.actions_poison)):
         setting = make_setting(name, config.num_states, actions, config.horizon, config.eta_clean)
         rows += monte_carlo(setting, config.etas, config.num_totals, config.replicates, config.delta, config.seed)
-    shape = bc_shape(config.shape_sizes, config.shape_num_experts, config.actions_prop1,
-                     config.shape_replicates, config.seed)
+    shape = bc_shape(
+        config.shape_sizes, config.shape_num_experts, config.actions_prop1, config.shape_replicates, config.seed
+    )
     _write_csv(config.out / "monte_carlo.csv", rows)
     _write_csv(config.out / "bc_shape.csv", shape)
     mc, bc = monte_carlo_table(rows), bc_shape_table(shape)
@@ -198,7 +253,8 @@ def main(config: Config) -> dict[str, list[dict]]:
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}
     (config.out / "results.md").write_text(
         f"# Tabular theory check\n\nConfig: `{settings}`\n\n## Example 1\n\n{ex1}\n\n"
-        f"## Monte Carlo\n\n{mc}\n\n## BC shape\n\n{bc}\n")
+        f"## Monte Carlo\n\n{mc}\n\n## BC shape\n\n{bc}\n"
+    )
     print(f"wrote {config.out} in {time.perf_counter() - start:.1f} s")
     return {"monte_carlo": rows, "bc_shape": shape}
 
@@ -214,7 +270,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     args = parser.parse_args(argv)
     config = Config(out=args.out, seed=args.seed, delta=args.delta)
     if args.quick:
-        config = replace(config, **QUICK)
+        config = quick(config)
     if args.seeds is not None:
         if args.seeds < 1:
             parser.error(f"--seeds should be >= 1, got {args.seeds}")

@@ -27,6 +27,7 @@ __all__ = [
     "Theorem3Check",
     "example1",
     "example1_data",
+    "example1_rows",
     "expert_style_mask",
     "margin",
     "max_margin_direction",
@@ -65,13 +66,20 @@ def max_margin_direction(positives: np.ndarray, negatives: np.ndarray) -> tuple[
         ValueError: if the two sets are not linearly separable (Assumption 2 fails).
     """
     dim = positives.shape[1]
-    rows = np.vstack([np.hstack([positives, -np.ones((len(positives), 1))]),
-                      np.hstack([-negatives, np.ones((len(negatives), 1))])])
+    rows = np.vstack(
+        [np.hstack([positives, -np.ones((len(positives), 1))]), np.hstack([-negatives, np.ones((len(negatives), 1))])]
+    )
     constraint = {"type": "ineq", "fun": lambda z: rows @ z - 1.0, "jac": lambda z: rows}
     start = np.zeros(dim + 1)
     start[:dim] = positives.mean(0) - negatives.mean(0)
-    result = minimize(lambda z: 0.5 * z[:dim] @ z[:dim], start, jac=lambda z: np.r_[z[:dim], 0.0],
-                      constraints=[constraint], method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
+    result = minimize(
+        lambda z: 0.5 * z[:dim] @ z[:dim],
+        start,
+        jac=lambda z: np.r_[z[:dim], 0.0],
+        constraints=[constraint],
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
     if not result.success or np.any(rows @ result.x < 1.0 - 1e-6):
         raise ValueError("positives and negatives are not linearly separable: Assumption 2 does not hold")
     u = result.x[:dim]
@@ -116,8 +124,12 @@ class Theorem3Check:
 
 
 def theorem3_check(
-    data: CountData, features: np.ndarray, positive_mask: np.ndarray, step: int = 0,
-    l2: float = 0.0, grid: int = 2001,
+    data: CountData,
+    features: np.ndarray,
+    positive_mask: np.ndarray,
+    step: int = 0,
+    l2: float = 0.0,
+    grid: int = 2001,
 ) -> Theorem3Check:
     """Compute Theorem 3's quantities at ``step`` for the pairs present in ``D^U``.
 
@@ -144,11 +156,23 @@ def theorem3_check(
 
     lipschitz = float(np.linalg.norm(pos[np.argmin(pos @ theta_star)] - neg[np.argmax(neg @ theta_star)]))
     ts = np.linspace(0.0, 1.0, grid)
-    tau = min(np.linalg.eigvalsh(linear_discriminator_loss(
-        (theta_star + t * (theta_bar - theta_star))[None], features, d_e, d_u, l2)[2][0])[0] for t in ts)
-    return Theorem3Check(theta_star, theta_bar, loss(theta_star), loss(theta_bar), margin_bar,
-                         margin(theta_star, pos, neg), lipschitz, float(tau),
-                         float(np.linalg.norm(theta_bar - theta_star)))
+    tau = min(
+        np.linalg.eigvalsh(
+            linear_discriminator_loss((theta_star + t * (theta_bar - theta_star))[None], features, d_e, d_u, l2)[2][0]
+        )[0]
+        for t in ts
+    )
+    return Theorem3Check(
+        theta_star,
+        theta_bar,
+        loss(theta_star),
+        loss(theta_bar),
+        margin_bar,
+        margin(theta_star, pos, neg),
+        lipschitz,
+        float(tau),
+        float(np.linalg.norm(theta_bar - theta_star)),
+    )
 
 
 def example1_data() -> tuple[CountData, np.ndarray, np.ndarray]:
@@ -183,10 +207,16 @@ def example1() -> Theorem3Check:
 def example1_rows(check: Theorem3Check) -> list[tuple[str, float, float]]:
     """``(quantity, computed, paper)`` rows for printing Example 1 beside Appendix D.5."""
     computed = {
-        "theta_star_1": check.theta_star[0], "theta_star_2": check.theta_star[1],
-        "loss_theta_star": check.loss_theta_star, "loss_theta_bar": check.loss_theta_bar,
-        "theta_bar_1": check.theta_bar[0], "theta_bar_2": check.theta_bar[1],
-        "margin_theta_bar": check.margin_theta_bar, "lipschitz_L": check.lipschitz_L,
-        "tau": check.tau, "lhs_sqrt_2gap_over_tau": check.lhs, "rhs_margin_over_L": check.rhs,
+        "theta_star_1": check.theta_star[0],
+        "theta_star_2": check.theta_star[1],
+        "loss_theta_star": check.loss_theta_star,
+        "loss_theta_bar": check.loss_theta_bar,
+        "theta_bar_1": check.theta_bar[0],
+        "theta_bar_2": check.theta_bar[1],
+        "margin_theta_bar": check.margin_theta_bar,
+        "lipschitz_L": check.lipschitz_L,
+        "tau": check.tau,
+        "lhs_sqrt_2gap_over_tau": check.lhs,
+        "rhs_margin_over_L": check.rhs,
     }
     return [(name, float(computed[name]), float(value)) for name, value in EXAMPLE1_PAPER.items()]

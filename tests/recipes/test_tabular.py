@@ -74,8 +74,9 @@ def test_prop2_numerical_onehot_discriminator_matches_closed_form() -> None:
     # ... and union-only pairs are the separable direction: weight -> 0 (only as fast as the ridge allows).
     assert weights[(data.union > 0) & ~seen].max() < 1e-6
     expert_states = data.expert.sum(-1) > 0
-    np.testing.assert_allclose(weighted_bc_policy(data, weights)[expert_states], bc_policy(data)[expert_states],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        weighted_bc_policy(data, weights)[expert_states], bc_policy(data)[expert_states], atol=1e-6
+    )
 
 
 # --- closed forms against brute-force likelihood maximisation --------------------------------
@@ -273,16 +274,35 @@ def test_bad_inputs_raise() -> None:
 def test_quick_command_writes_everything(tmp_path: Path) -> None:
     out = tmp_path / "tabular"
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    proc = subprocess.run([sys.executable, "-m", "recipes.tabular.run", "--quick", "--out", str(out)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "recipes.tabular.run", "--quick", "--out", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Example 1" in proc.stdout and "| lhs_sqrt_2gap_over_tau | 0.5224 | 0.520 |" in proc.stdout
-    for name in ["example1.csv", "monte_carlo.csv", "bc_shape.csv", "results.md", "gap_vs_n_prop1.png",
-                 "gap_vs_n_poison.png", "nbcu_limit.png", "bc_shape.png"]:
+    for name in [
+        "example1.csv",
+        "monte_carlo.csv",
+        "bc_shape.csv",
+        "results.md",
+        "gap_vs_n_prop1.png",
+        "gap_vs_n_poison.png",
+        "nbcu_limit.png",
+        "bc_shape.png",
+    ]:
         assert (out / name).stat().st_size > 0, name
 
 
 def test_command_rejects_bad_flags(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "recipes.tabular.run", "--quick", "--seeds", "0",
-                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "recipes.tabular.run", "--quick", "--seeds", "0", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode != 0 and "--seeds should be >= 1" in proc.stderr
