@@ -1,0 +1,144 @@
+"""Training speed: NBCU and ISW-BC through Lightning against a minimal plain-PyTorch loop.
+
+Same data (the noisy-expert union of a generated data set, or random tensors of the
+same shape with ``--synthetic``), same network (tanh-Gaussian MLP 256-256), batch 256,
+Adam 3e-4, one thread. The variants are measured in interleaved rounds so that a load
+change on a shared machine hits all of them alike; the table gives the median over
+rounds of steps/s after ``--warmup`` steps, and each variant's ratio to the plain loop::
+
+    python -m recipes.mujoco.speed --steps 1000 --rounds 3
+
+Variants: ``plain_nbcu`` (no Lightning, no DataLoader: index tensors, step Adam),
+``plain_iswbc_joint`` (the same loop plus one discriminator step with the interpolate
+penalty, written with ``lightning_iswbc.functional``), ``lightning_nbcu``,
+``lightning_iswbc_joint`` (``DiscriminatorCallback``, joint, interpolate GP) and
+``lightning_iswbc_pretrain`` (pretrain schedule; the discriminator's pretraining is
+not counted, it happens before the timed steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, RandomSampler
+
+from lightning_iswbc import Discriminator, DiscriminatorCallback, IdentityEmbedding, batch_collate, make_union
+from lightning_iswbc.functional import (
+    discriminator_loss,
+    gradient_penalty_interpolates,
+    importance_weights,
+)
+from recipes.mujoco.policy import PolicyModule, TanhGaussian
+
+BATCH = 256
+
+
+class _Clock(L.Callback):
+    """Wall time between the end of batch ``warmup`` and the end of training."""
+
+    def __init__(self, warmup: int) -> None:
+        self.warmup, self.t0, self.t1 = warmup, 0.0, 0.0
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        if trainer.global_step == self.warmup:
+            self.t0 = time.perf_counter()
+        self.t1 = time.perf_counter()
+
+
+def plain(expert: dict, supp: dict, steps: int, warmup: int, joint: bool) -> float:
+    torch.manual_seed(0)
+    obs = torch.cat([expert["obs"], supp["obs"]])
+    act = torch.cat([expert["action"], supp["action"]])
+    n, ne = len(obs), len(expert["obs"])
+    pi = TanhGaussian(obs.shape[1], act.shape[1])
+    opt = torch.optim.Adam(pi.parameters(), lr=3e-4)
+    disc = Discriminator(obs.shape[1], IdentityEmbedding(act.shape[1]))
+    dopt = torch.optim.Adam(disc.parameters(), lr=3e-4)
+    for i in range(steps + warmup):
+        if i == warmup:
+            t0 = time.perf_counter()
+        idx = torch.randint(n, (BATCH,))
+        o, a = obs[idx], act[idx]
+        w = None
+        if joint:
+            e = torch.randint(ne, (BATCH,))
+            ze, zu = disc.head_input(obs[e], act[e]), disc.head_input(o, a)
+            lu = disc.head(zu)
+            w = importance_weights(lu.detach())
+            loss_d = discriminator_loss(disc.head(ze), lu) + gradient_penalty_interpolates(disc.head, ze, zu)
+            dopt.zero_grad()
+            loss_d.backward()
+            dopt.step()
+        lp = pi.log_prob(o, a)
+        loss = -(lp if w is None else w * lp).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return steps / (time.perf_counter() - t0)
+
+
+def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str | None) -> float:
+    torch.manual_seed(0)
+    union = make_union(expert, supp)
+    module = PolicyModule(expert["obs"].shape[1], expert["action"].shape[1])
+    callbacks: list[L.Callback] = [_Clock(warmup)]
+    if schedule is not None:
+        callbacks.append(DiscriminatorCallback(expert, union, schedule=schedule, gradient_penalty="interpolates",
+                                               pretrain_steps=50 if schedule == "pretrain" else 0))
+    sampler = RandomSampler(union, replacement=True, num_samples=(steps + warmup) * BATCH)
+    loader = DataLoader(union, batch_size=BATCH, sampler=sampler, collate_fn=batch_collate)
+    trainer = L.Trainer(max_steps=steps + warmup, callbacks=callbacks, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu", devices=1)
+    trainer.fit(module, loader)
+    clock = callbacks[0]
+    return (steps - 1) / (clock.t1 - clock.t0)
+
+
+def load(synthetic: bool, env: str) -> tuple[dict, dict]:
+    keys = ("obs", "action")
+    if synthetic:
+        g = torch.Generator().manual_seed(0)
+        e = {"obs": torch.randn(50, 11, generator=g), "action": torch.rand(50, 3, generator=g) * 2 - 1}
+        s = {"obs": torch.randn(15000, 11, generator=g), "action": torch.rand(15000, 3, generator=g) * 2 - 1}
+        return e, s
+    from recipes.mujoco.train import Config, load_data
+
+    data = load_data(Config(env=env, setting="noisy_expert"))
+    return {k: data.expert[k] for k in keys}, {k: data.supplementary[k] for k in keys}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=1000, help="timed steps per measurement")
+    p.add_argument("--warmup", type=int, default=50)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--synthetic", action="store_true", help="random tensors of Hopper's shapes instead of data")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    expert, supp = load(args.synthetic, args.env)
+    variants = {
+        "plain_nbcu": lambda: plain(expert, supp, args.steps, args.warmup, joint=False),
+        "plain_iswbc_joint": lambda: plain(expert, supp, args.steps, args.warmup, joint=True),
+        "lightning_nbcu": lambda: lightning(expert, supp, args.steps, args.warmup, None),
+        "lightning_iswbc_joint": lambda: lightning(expert, supp, args.steps, args.warmup, "joint"),
+        "lightning_iswbc_pretrain": lambda: lightning(expert, supp, args.steps, args.warmup, "pretrain"),
+    }
+    rates: dict[str, list[float]] = {k: [] for k in variants}
+    for r in range(args.rounds):
+        for name, fn in variants.items():
+            rates[name].append(fn())
+            print(f"round {r} {name}: {rates[name][-1]:.0f} steps/s", flush=True)
+    base = statistics.median(rates["plain_nbcu"])
+    print(f"\n| variant | steps/s (median of {args.rounds}) | × plain NBCU |\n|---|---|---|")
+    for name, rs in rates.items():
+        m = statistics.median(rs)
+        print(f"| {name} | {m:.0f} | {m / base:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
