@@ -27,7 +27,7 @@ import numpy as np
 from recipes.atari.train import METHODS, Config, run
 
 SMALL = dict(steps=300, batch_size=32, first=None, eval_episodes=3, eval_max_steps=2000)
-PAPER = dict(steps=200_000, batch_size=256, first=100_000, eval_episodes=10, eval_max_steps=27_000)
+PAPER = dict(steps=200_000, batch_size=256, first=100_000, eval_episodes=10, eval_max_steps=27_000)  # Appendix H.1.2
 KEY = ("game", "setting", "method", "seed")
 # The paper's Table 3 (raw scores), for the README's side-by-side table.
 PAPER_TABLE3 = {
@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--eval-episodes", type=int)
     p.add_argument("--eval-max-steps", type=int)
     p.add_argument("--accelerator", default="auto")
+    p.add_argument("--num-workers", type=int, default=0, help="loader worker processes (use a few on a GPU)")
     p.add_argument("--progress-bar", action="store_true")
     args = p.parse_args(argv)
     scale = dict(PAPER if args.paper else SMALL)
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     path = os.path.join(args.out, "results.csv")
     rows = _read_rows(path)
     done = {tuple(str(r[k]) for k in KEY) for r in rows}
-    base = Config(accelerator=args.accelerator, progress_bar=args.progress_bar, **scale)
+    base = Config(accelerator=args.accelerator, num_workers=args.num_workers, progress_bar=args.progress_bar, **scale)
     for game in args.games.split(","):
         for setting in args.settings.split(","):
             for method in methods:

@@ -120,7 +120,9 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
     def __init__(self, slices: Sequence[dict[str, np.ndarray]]) -> None:
         if not slices:
             raise ValueError("ReplayDataset needs at least one replay slice")
-        self.frames = torch.from_numpy(np.concatenate([s["observation"] for s in slices]))
+        # One zero frame appended: the padding of every stack, so a batch is one gather.
+        zero = np.zeros((1, *slices[0]["observation"].shape[1:]), np.uint8)
+        self.frames = torch.from_numpy(np.concatenate([s["observation"] for s in slices] + [zero]))
         self.actions = torch.from_numpy(np.concatenate([s["action"] for s in slices]).astype(np.int16))
         self.terminals = torch.from_numpy(np.concatenate([s["terminal"] for s in slices]).astype(bool))
         cut = self.terminals.clone()
@@ -132,7 +134,7 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
             raise ValueError("actions should be >= 0 (indices into the game's minimal action set)")
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return len(self.actions)
 
     @property
     def nbytes(self) -> int:
@@ -140,7 +142,7 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
         return sum(t.numel() * t.element_size() for t in (self.frames, self.actions, self.terminals, self._cut))
 
     def stack_indices(self, idx: Tensor) -> tuple[Tensor, Tensor]:
-        """Frame indices ``[n, 4]`` (oldest first) and a mask of those that are real frames."""
+        """Frame indices ``[n, 4]`` (oldest first), the zero frame where a stack has no real one."""
         offsets = torch.arange(STACK - 1, -1, -1)
         src = idx[:, None] - offsets[None, :]
         valid = torch.ones_like(src, dtype=torch.bool)
@@ -150,13 +152,12 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
             j = idx - k
             ok = (j >= 0) & ~self._cut[j.clamp(min=0)]
             valid[:, STACK - 1 - k] = valid[:, STACK - k] & ok
-        return src.clamp(min=0), valid
+        return torch.where(valid, src, len(self)), valid
 
     def __getitems__(self, indices: Sequence[int] | Tensor) -> dict[str, Tensor]:
         idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
-        src, valid = self.stack_indices(idx)
-        obs = self.frames[src] * valid[:, :, None, None].to(torch.uint8)
-        return {"obs": obs, "action": self.actions[idx].long()}
+        src, _ = self.stack_indices(idx)
+        return {"obs": self.frames[src], "action": self.actions[idx].long()}
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         b = self.__getitems__([int(index)])

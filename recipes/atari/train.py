@@ -66,6 +66,8 @@ class Config:
     eval_episodes: int = 10
     eval_max_steps: int = MAX_EPISODE_STEPS
     accelerator: str = "auto"
+    num_workers: int = 0
+    """Loader worker processes; on a GPU, a few keep the stacking off the training loop's critical path."""
     progress_bar: bool = False
     extra: dict = field(default_factory=dict)
     """Extra keyword arguments for the DemoDICE / DWBC callbacks."""
@@ -166,7 +168,10 @@ def train_loader(cfg: Config, data: ReplayData) -> DataLoader:
     else:
         ds, ranges = data.union, data.union.buffer_ranges
     sampler = SplitBatchSampler(ranges, cfg.batch_size, num_batches=cfg.steps, seed=cfg.seed)
-    return DataLoader(ds, batch_sampler=sampler, collate_fn=batch_collate)
+    return DataLoader(
+        ds, batch_sampler=sampler, collate_fn=batch_collate, num_workers=cfg.num_workers,
+        pin_memory=torch.cuda.is_available(), persistent_workers=cfg.num_workers > 0,
+    )  # fmt: skip
 
 
 def run(cfg: Config) -> dict:

@@ -92,7 +92,7 @@ def test_stacks_respect_episode_boundaries(replay_dir):
     ]
     # Single-sample access agrees with the batch, and frames are stored once.
     assert torch.equal(ds[13]["obs"], obs[5])
-    assert ds.nbytes == len(ds) * BYTES_PER_TRANSITION
+    assert ds.nbytes == len(ds) * BYTES_PER_TRANSITION + 84 * 84  # + the shared zero frame
 
 
 def test_union_buffers_never_share_a_stack(replay_dir):
