@@ -1,0 +1,72 @@
+"""Union tagging, whole-batch datasets and their input checks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from lightning_iswbc import TensorDictDataset, UnionDataset, batch_collate, fetch_batch, make_union
+
+
+class DictDataset(Dataset):
+    def __init__(self, x: torch.Tensor, y: torch.Tensor) -> None:
+        self.x, self.y = x, y
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def __getitem__(self, i: int) -> dict:
+        return {"obs": self.x[i], "action": self.y[i]}
+
+
+def test_tensor_union_tags_index_and_expert() -> None:
+    u = make_union({"obs": torch.zeros(3, 2), "action": torch.zeros(3)}, {"obs": torch.ones(5, 2), "action": torch.ones(5)})
+    assert isinstance(u, TensorDictDataset) and isinstance(u, UnionDataset)
+    batch = next(iter(DataLoader(u, batch_size=8, collate_fn=batch_collate)))
+    assert batch["index"].tolist() == list(range(8))
+    assert batch["is_expert"].tolist() == [True] * 3 + [False] * 5
+    assert torch.equal(batch["obs"][3:], torch.ones(5, 2))
+
+
+def test_map_style_union_matches_tensor_union() -> None:
+    x, y = torch.randn(10, 3), torch.arange(10)
+    generic = make_union(DictDataset(x[:4], y[:4]), DictDataset(x[4:], y[4:]))
+    fast = make_union({"obs": x[:4], "action": y[:4]}, {"obs": x[4:], "action": y[4:]})
+    assert not isinstance(generic, TensorDictDataset)
+    idx = torch.tensor([7, 0, 5])
+    a, b = fetch_batch(generic, idx), fetch_batch(fast, idx)
+    for k in ("obs", "action", "index", "is_expert"):
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_corruption_flags_stay_off_the_batch() -> None:
+    u = make_union({"obs": torch.zeros(2, 1)}, {"obs": torch.ones(3, 1)}, is_corrupted=[True, False, True])
+    assert u.is_corrupted is not None and u.is_corrupted.tolist() == [False, False, True, False, True]
+    assert "is_corrupted" not in u[4]
+    with pytest.raises(ValueError, match="should flag each of the 3"):
+        make_union({"obs": torch.zeros(2, 1)}, {"obs": torch.ones(3, 1)}, is_corrupted=[True])
+
+
+def test_empty_expert_set_is_rejected() -> None:
+    with pytest.raises(ValueError, match="expert dataset is empty"):
+        make_union(DictDataset(torch.zeros(0, 2), torch.zeros(0)), DictDataset(torch.ones(3, 2), torch.ones(3)))
+
+
+def test_mismatched_shapes_are_rejected() -> None:
+    with pytest.raises(ValueError, match=r"`obs` has per-sample shape \(2,\) in the expert data but \(3,\)"):
+        make_union({"obs": torch.zeros(2, 2)}, {"obs": torch.zeros(4, 3)})
+    with pytest.raises(ValueError, match="same keys"):
+        make_union({"obs": torch.zeros(2, 2)}, {"state": torch.zeros(4, 2)})
+
+
+def test_non_finite_inputs_are_rejected() -> None:
+    with pytest.raises(ValueError, match="`obs` holds NaN or inf"):
+        make_union({"obs": torch.zeros(2, 2)}, {"obs": torch.tensor([[0.0, float("inf")]])})
+
+
+def test_reserved_keys_and_unequal_lengths() -> None:
+    with pytest.raises(ValueError, match="reserved"):
+        make_union({"index": torch.zeros(2)}, {"index": torch.zeros(2)})
+    with pytest.raises(ValueError, match="same length"):
+        TensorDictDataset({"a": torch.zeros(2), "b": torch.zeros(3)})
