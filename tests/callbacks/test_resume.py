@@ -1,0 +1,45 @@
+"""Interrupted and resumed from a checkpoint == uninterrupted: weights, draws, parameters."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import TinyClassifier, label_noise_problem, quiet_trainer
+from lightning.pytorch.callbacks import ModelCheckpoint
+from torch.utils.data import DataLoader
+
+from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union
+
+
+def run(out: Path, epochs: int, schedule: str, resampling: bool, ckpt: Path | None = None):  # type: ignore[no-untyped-def]
+    expert, supp, bad = label_noise_problem()
+    union = make_union(expert, supp, is_corrupted=bad)
+    sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=192, seed=1) if resampling else None
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule=schedule, pretrain_steps=30,
+                               hidden_sizes=(16,), batch_size=32, gradient_penalty="interpolates", sampler=sampler)
+    model = TinyClassifier()
+    loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, sampler=sampler, shuffle=False)
+    trainer = quiet_trainer(max_epochs=epochs, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
+                            enable_checkpointing=True)
+    trainer.fit(model, loader, ckpt_path=ckpt)
+    return cb, model, sampler
+
+
+@pytest.mark.parametrize(("schedule", "resampling"), [("joint", True), ("refresh", False), ("pretrain", True)])
+def test_resume_is_exact(tmp_path: Path, schedule: str, resampling: bool) -> None:
+    cb_full, model_full, s_full = run(tmp_path / "full", 4, schedule, resampling)
+    run(tmp_path / "part", 2, schedule, resampling)
+    cb_res, model_res, s_res = run(tmp_path / "res", 4, schedule, resampling, ckpt=tmp_path / "part" / "last.ckpt")
+    assert cb_full.weights is not None and cb_res.weights is not None
+    assert torch.equal(cb_full.weights, cb_res.weights)
+    assert cb_res._num_disc_steps == cb_full._num_disc_steps
+    for a, b in zip(model_full.parameters(), model_res.parameters()):
+        assert torch.equal(a, b)
+    for a, b in zip(cb_full.discriminator.parameters(), cb_res.discriminator.parameters()):  # type: ignore[union-attr]
+        assert torch.equal(a, b)
+    if resampling:
+        assert list(s_full) == list(s_res)  # type: ignore[arg-type]
+    # The resumed run trained only the last two epochs: the model saw half the batches.
+    assert len(model_res.seen_weights) * 2 == len(model_full.seen_weights)

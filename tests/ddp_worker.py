@@ -1,0 +1,71 @@
+"""Worker for the 2-process DDP test (run as a script; Lightning re-launches it per rank).
+
+Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
+Each rank writes OUT_DIR/rank{r}.pt with the union weights, the indices it trained on per
+epoch, the sampler's global draw per epoch, and the final parameters.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from torch.utils.data import DataLoader
+
+sys.path.insert(0, str(Path(__file__).parent))
+from helpers import TinyClassifier, label_noise_problem  # noqa: E402
+
+from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union  # noqa: E402
+
+
+class Recorder(TinyClassifier):
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: dict[int, list[int]] = {}
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        self.seen.setdefault(self.current_epoch, []).extend(batch["index"].tolist())
+        return super().training_step(batch, batch_idx)
+
+
+class DrawRecorder(L.Callback):
+    def __init__(self, sampler: ImportanceWeightedSampler) -> None:
+        self.sampler, self.draws = sampler, {}
+
+    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.draws[trainer.current_epoch] = list(self.sampler)
+
+
+def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
+    torch.set_num_threads(1)
+    expert, supp, bad = label_noise_problem()
+    union = make_union(expert, supp, is_corrupted=bad)
+    sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(16,),
+                               batch_size=32, gradient_penalty="interpolates", sampler=sampler)
+    draws = DrawRecorder(sampler)
+    model = Recorder()
+    trainer = L.Trainer(
+        accelerator="cpu", devices=2, strategy="ddp", max_epochs=max_epochs, logger=False,
+        enable_progress_bar=False, enable_model_summary=False,
+        callbacks=[cb, draws, ModelCheckpoint(dirpath=out / "ckpt", save_last=True, every_n_epochs=1)],
+    )
+    trainer.fit(model, DataLoader(union, batch_size=32, sampler=sampler, collate_fn=batch_collate), ckpt_path=ckpt)
+    assert cb.discriminator is not None
+    torch.save(
+        {
+            "weights": cb.weights,
+            "seen": model.seen,
+            "draws": draws.draws,
+            "params": [p.detach().clone() for p in model.parameters()],
+            "disc": [p.detach().clone() for p in cb.discriminator.parameters()],
+        },
+        out / f"rank{trainer.global_rank}.pt",
+    )
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3] if len(sys.argv) > 3 else None)
