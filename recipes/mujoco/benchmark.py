@@ -75,6 +75,14 @@ def _worker(cfg_dict: dict[str, Any], path: str) -> str:
            f"return {res['return']:.0f} ({100 * res['normalized_score']:.0f}%), {res['train_steps_per_s']:.0f} steps/s"
 
 
+def _call(fn, *args) -> tuple[bool, str]:
+    """``(True, fn(*args))``, or ``(False, error)``: one broken cell should not lose the grid."""
+    try:
+        return True, fn(*args)
+    except Exception as err:
+        return False, f"{type(err).__name__}: {err}"
+
+
 def load_results(out: Path) -> list[dict[str, Any]]:
     return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
 
@@ -168,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--subsample", type=int, default=20)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--expert-dir", default=Config.expert_dir)
-    p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each")
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each (1: in this process)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     for m in args.methods.split(","):
@@ -193,16 +201,17 @@ def main(argv: list[str] | None = None) -> None:
 
         for env in args.envs.split(","):  # once, before the workers race for it
             ensure_minari(env, expert_dir=args.expert_dir)
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
-            jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)))) for c in todo]
-            failed = 0
-            for c, j in zip(todo, jobs):
-                try:
-                    print(j.get(), flush=True)
-                except Exception as err:  # report and go on: one broken cell should not lose the grid
-                    failed += 1
-                    print(f"{c.env} {c.setting} {c.method} s{c.seed}: FAILED {type(err).__name__}: {err}", flush=True)
+        failed = 0
+        if args.jobs == 1:  # sequential: no worker processes to start (each costs an import of torch)
+            results = [(c, _call(_worker, asdict(c), str(run_path(args.out, c)))) for c in todo]
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
+                jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)))) for c in todo]
+                results = [(c, _call(j.get)) for c, j in zip(todo, jobs)]
+        for c, (ok, msg) in results:
+            failed += not ok
+            print(msg if ok else f"{c.env} {c.setting} {c.method} s{c.seed}: FAILED {msg}", flush=True)
     print(report(args.out))
     if todo and failed:
         sys.exit(1)

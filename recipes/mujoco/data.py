@@ -158,8 +158,10 @@ def to_hdf5(path: str | Path, trajs: list[Trajectory]) -> None:
 def load_hdf5(path: str | Path) -> list[Trajectory]:
     """Trajectories of a D4RL-style HDF5 file, split at ``terminals | timeouts``.
 
-    ``next_observations`` is used when present; otherwise the next row's observation
-    (D4RL's older files), and the last transition of a file without it is dropped.
+    ``next_observations`` is used when present. D4RL's older files lack it: then the next
+    row's observation is used within an episode, and an episode's last transition is
+    dropped unless it terminates (its successor state is unknown; after a termination
+    it is never used).
     """
     import h5py
 
@@ -170,16 +172,21 @@ def load_hdf5(path: str | Path) -> list[Trajectory]:
         term = np.asarray(f["terminals"], bool).reshape(-1)
         tout = np.asarray(f["timeouts"], bool).reshape(-1) if "timeouts" in f else np.zeros_like(term)
         nxt = np.asarray(f["next_observations"], np.float32) if "next_observations" in f else None
-    if nxt is None:
-        nxt, n = np.concatenate([obs[1:], obs[-1:]]), len(obs) - 1
-        obs, act, rew, term, tout = obs[:n], act[:n], rew[:n], term[:n], tout[:n]
     ends = np.flatnonzero(term | tout).tolist()
     if not ends or ends[-1] != len(obs) - 1:
         ends.append(len(obs) - 1)
     out, start = [], 0
     for e in ends:
         s = slice(start, e + 1)
-        out.append({"obs": obs[s], "next_obs": nxt[s], "action": act[s], "reward": rew[s], "terminal": term[s]})
+        t = {"obs": obs[s], "action": act[s], "reward": rew[s], "terminal": term[s]}
+        if nxt is not None:
+            t["next_obs"] = nxt[s]
+        else:
+            t["next_obs"] = np.concatenate([t["obs"][1:], t["obs"][-1:]])
+            if not t["terminal"][-1]:
+                t = {k: v[:-1] for k, v in t.items()}
+        if len(t["reward"]):
+            out.append(t)
         start = e + 1
     return out
 

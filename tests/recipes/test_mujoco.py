@@ -1,0 +1,180 @@
+"""MuJoCo recipe: data generation and loading, the policy's likelihood, every method's
+training step, and the benchmark command run tiny in a subprocess."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("mujoco")
+pytest.importorskip("gymnasium")
+
+import lightning as L  # noqa: E402
+
+import lightning_iswbc.callbacks as cbs  # noqa: E402
+from recipes.mujoco.data import (  # noqa: E402
+    collect,
+    load_hdf5,
+    make_setting,
+    random_policy,
+    to_hdf5,
+)
+from recipes.mujoco.experts import LinearExpert  # noqa: E402
+from recipes.mujoco.policy import TanhGaussian  # noqa: E402
+from recipes.mujoco.train import Config, build  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = "Hopper-v5"
+
+
+def tiny_expert(path: Path) -> LinearExpert:
+    """A fixed random linear policy standing in for a trained expert (episodes end fast)."""
+    e = LinearExpert(weight=np.random.default_rng(0).normal(0, 0.3, (3, 11)), obs_mean=np.zeros(11),
+                     obs_var=np.ones(11), mean_return=1000.0, std_return=0.0, random_return=-20.0)
+    path.mkdir(parents=True, exist_ok=True)
+    e.save(path / f"{ENV}.npz")
+    return e
+
+
+@pytest.fixture(scope="module")
+def trajs(tmp_path_factory):
+    expert = tiny_expert(tmp_path_factory.mktemp("experts"))
+    return collect(ENV, expert.act, 16, seed=0, max_steps=40), collect(ENV, random_policy(ENV, 0), 10, seed=500)
+
+
+def test_linear_expert_roundtrip_and_clip(tmp_path):
+    e = tiny_expert(tmp_path)
+    back = LinearExpert.load(tmp_path / f"{ENV}.npz")
+    obs = np.random.default_rng(1).normal(0, 50, (7, 11))
+    np.testing.assert_allclose(back.act(obs), e.act(obs))
+    assert back.mean_return == 1000.0 and np.abs(back.act(obs)).max() <= 1.0
+
+
+def test_collect_splits_at_termination_and_time_limit(trajs):
+    expert, _ = trajs
+    for t in expert:
+        n = len(t["reward"])
+        assert n <= 40 and t["obs"].shape == (n, 11) and t["action"].shape == (n, 3)
+        assert not t["terminal"][:-1].any()  # termination only at the end
+        np.testing.assert_array_equal(t["obs"][1:], t["next_obs"][:-1])
+
+
+def test_minari_roundtrip(trajs, tmp_path, monkeypatch):
+    pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    from recipes.mujoco.data import load_minari, to_minari
+
+    to_minari("test/hopper/expert-v0", trajs[0], ENV)
+    back = load_minari("test/hopper/expert-v0")
+    assert len(back) == len(trajs[0])
+    for a, b in zip(trajs[0], back):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-6)
+
+
+def test_hdf5_roundtrip_and_old_layout(trajs, tmp_path):
+    pytest.importorskip("h5py")
+    import h5py
+
+    to_hdf5(tmp_path / "d.hdf5", trajs[0])
+    back = load_hdf5(tmp_path / "d.hdf5")
+    assert [len(t["reward"]) for t in back] == [len(t["reward"]) for t in trajs[0]]
+    for a, b in zip(trajs[0], back):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k])
+    with h5py.File(tmp_path / "d.hdf5", "a") as f:  # D4RL's older files have no next_observations
+        del f["next_observations"]
+    old, new = load_hdf5(tmp_path / "d.hdf5"), trajs[0]
+    assert len(old) == len(new)
+    for a, b in zip(old, new):
+        n = len(a["reward"])
+        assert n == len(b["reward"]) - (0 if b["terminal"][-1] else 1)
+        np.testing.assert_allclose(a["next_obs"][: n - 1], b["next_obs"][: n - 1])
+        np.testing.assert_allclose(a["action"], b["action"][:n])
+
+
+def test_settings_counts_flags_and_errors(trajs):
+    expert, rand = trajs
+    d = make_setting("noisy_expert", expert, rand, subsample=4, seed=0)
+    n0 = len(expert[0]["reward"])
+    assert len(d.expert["obs"]) == len(range(0, n0, 4))
+    lens = [len(t["reward"]) for t in expert[1:16]]
+    assert len(d.is_corrupted) == sum(lens) and int(d.is_corrupted.sum()) == sum(lens[10:])
+    clean_actions = torch.as_tensor(np.concatenate([t["action"] for t in expert[1:11]]))
+    torch.testing.assert_close(d.supplementary["action"][~d.is_corrupted], clean_actions)
+    assert not torch.allclose(d.supplementary["action"][d.is_corrupted],
+                              torch.as_tensor(np.concatenate([t["action"] for t in expert[11:16]])))
+    # States are normalised with the supplementary statistics.
+    torch.testing.assert_close(d.supplementary["obs"].mean(0), torch.zeros(11), atol=1e-4, rtol=0)
+    assert len(d.oracle_expert()["obs"]) == len(d.expert["obs"]) + int((~d.is_corrupted).sum())
+    r = make_setting("expert_random", expert, rand)
+    assert int(r.is_corrupted.sum()) == sum(len(t["reward"]) for t in rand)
+    with pytest.raises(ValueError, match="`setting` should be one of"):
+        make_setting("full", expert, rand)
+    with pytest.raises(ValueError, match="needs 16 expert trajectories"):
+        make_setting("noisy_expert", expert[:5], rand)
+
+
+def test_log_prob_matches_torch_distributions():
+    from torch.distributions import Normal, TransformedDistribution
+    from torch.distributions.transforms import TanhTransform
+
+    torch.manual_seed(0)
+    pi = TanhGaussian(5, 3, hidden=(16, 16))
+    obs, act = torch.randn(64, 5), torch.rand(64, 3) * 1.8 - 0.9
+    mean, log_std = pi(obs)
+    ref = TransformedDistribution(Normal(mean, log_std.exp()), TanhTransform()).log_prob(act).sum(-1)
+    torch.testing.assert_close(pi.log_prob(obs, act), ref, atol=1e-4, rtol=1e-4)
+    saturated = pi.log_prob(obs, torch.sign(torch.randn(64, 3)))  # expert actions at ±1 (clipped)
+    assert torch.isfinite(saturated).all()
+    assert torch.equal(pi.act(obs), torch.tanh(mean))
+
+
+@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc"])
+def test_each_method_trains(trajs, method):
+    d = make_setting("noisy_expert", *trajs, subsample=2)
+    cfg = Config(method=method, steps=4, batch_size=32, eval_every=4)
+    name = {"demodice": "DemoDICECallback", "dwbc": "DWBCCallback"}.get(method)
+    if name is not None and not hasattr(cbs, name):
+        with pytest.raises(NotImplementedError, match=f"no {name}"):
+            build(cfg, d)
+        return
+    module, loader, callbacks = build(cfg, d)
+    before = [p.detach().clone() for p in module.parameters()]
+    L.Trainer(max_steps=4, callbacks=callbacks, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+              enable_model_summary=False, accelerator="cpu").fit(module, loader)
+    assert any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))
+    if method == "iswbc":
+        w = callbacks[0].weights
+        assert w is not None and len(w) == len(loader.dataset) and (w >= 0).all()
+    n_train = len(loader.dataset)
+    expected = {"bc": len(d.expert["obs"]), "oracle": len(d.oracle_expert()["obs"])}
+    assert n_train == expected.get(method, len(d.expert["obs"]) + len(d.supplementary["obs"]))
+
+
+def test_benchmark_command_tiny_and_resumable(tmp_path):
+    pytest.importorskip("minari")
+    pytest.importorskip("matplotlib")
+    tiny_expert(tmp_path / "experts")
+    cmd = [sys.executable, "-m", "recipes.mujoco.benchmark", "--methods", "bc,iswbc", "--seeds", "0",
+           "--steps", "60", "--eval-every", "30", "--eval-episodes", "2", "--final-evals", "2",
+           "--subsample", "2", "--expert-dir", str(tmp_path / "experts"), "--out", str(tmp_path / "out")]
+    env = {"MINARI_DATASETS_PATH": str(tmp_path / "minari"), "PATH": "", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv")))
+    assert sorted(r["method"] for r in rows) == ["bc", "iswbc"]
+    for col in ("env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s",
+                "train_steps_per_s"):
+        assert all(r[col] != "" for r in rows), col
+    assert rows[0]["steps"] == "60"
+    for f in ("results.md", "curves.png", "weights.png"):
+        assert (tmp_path / "out" / f).stat().st_size > 0
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+    assert again.returncode == 0 and "0 runs to do" in again.stdout
