@@ -1,0 +1,1 @@
+"""Noisy-label classification on scikit-learn's bundled digits: BC, NBCU, ISW-BC, oracle."""

@@ -1,0 +1,3 @@
+from recipes.digits.run import main
+
+main()

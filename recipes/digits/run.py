@@ -1,0 +1,236 @@
+"""Noisy-label digits: a little trusted data, a lot of corrupted labels, four learners.
+
+The embedded default job of lightning-iswbc. scikit-learn ships the 8x8 digits (1797
+images), so it runs anywhere with no download:
+
+- trusted ("expert") set: ``n_trusted`` clean training samples;
+- supplementary set: the rest of the training split with a fraction ``noise`` of labels
+  corrupted, symmetric (uniform over the other classes) or pair-flip (class k -> k+1);
+- learners, one MLP recipe for all: BC (trusted only), NBCU (union, weight 1), ISW-BC
+  (union, ``DiscriminatorCallback`` weights), oracle (trusted + the clean supplementary
+  samples only: the ceiling of any data selection; it uses the corruption flags, which no
+  other learner sees);
+- metric: accuracy on a clean held-out test split; for ISW-BC also the effective sample
+  size and the mean weight on clean vs corrupted supplementary samples.
+
+Run: ``python -m recipes.digits`` (add ``--help`` for the options).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from sklearn.datasets import load_digits
+from torch import nn
+from torch.utils.data import DataLoader
+
+from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union, weighted_mean
+
+METHODS = ("bc", "nbcu", "iswbc", "oracle")
+
+
+@dataclass
+class Config:
+    """Every knob of the job; the defaults are the table in recipes/digits/README.md."""
+
+    settings: list[str] = field(default_factory=lambda: ["symmetric:0.4", "pairflip:0.6"])
+    """Noise settings as ``kind:rate``; kind is ``symmetric`` or ``pairflip``."""
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    n_trusted: int = 100
+    """Clean trusted samples (the rest of the training split is supplementary)."""
+    test_fraction: float = 0.3
+    steps: int = 1500
+    """Classifier gradient steps, the same for every method."""
+    batch_size: int = 64
+    lr: float = 1e-3
+    hidden: int = 256
+    disc_steps: int = 2000
+    """Discriminator steps before the classifier trains (the ``pretrain`` schedule)."""
+    disc_lr: float = 1e-3
+    disc_hidden: int = 256
+    disc_weight_decay: float = 1e-4
+    clip_max: float = 10.0
+    """Cap on the importance weights (variance control)."""
+    out: str = "runs/digits"
+    progress: bool = True
+
+
+# ---------------------------------------------------------------------------- data
+def corrupt(labels: np.ndarray, kind: str, rate: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Corrupt exactly ``round(rate * n)`` labels; returns (noisy labels, corrupted flags)."""
+    if kind not in ("symmetric", "pairflip"):
+        raise ValueError(f"noise kind should be 'symmetric' or 'pairflip', got {kind!r}")
+    if not 0 <= rate < 1:
+        raise ValueError(f"noise rate should be in [0, 1), got {rate}")
+    n = len(labels)
+    flags = np.zeros(n, dtype=bool)
+    flags[rng.choice(n, size=round(rate * n), replace=False)] = True
+    noisy = labels.copy()
+    if kind == "pairflip":
+        noisy[flags] = (labels[flags] + 1) % 10
+    else:  # a uniformly drawn *other* class
+        noisy[flags] = (labels[flags] + rng.integers(1, 10, size=flags.sum())) % 10
+    return noisy, flags
+
+
+def make_data(kind: str, rate: float, seed: int, cfg: Config) -> dict[str, dict[str, torch.Tensor] | torch.Tensor]:
+    digits = load_digits()
+    x = (digits.data / 16.0).astype(np.float32)
+    y = digits.target.astype(np.int64)
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(x))
+    n_test = round(cfg.test_fraction * len(x))
+    test, train = perm[:n_test], perm[n_test:]
+    trusted, supp = train[: cfg.n_trusted], train[cfg.n_trusted :]
+    noisy, flags = corrupt(y[supp], kind, rate, rng)
+    t = torch.as_tensor
+    return {
+        "expert": {"obs": t(x[trusted]), "action": t(y[trusted])},
+        "supplementary": {"obs": t(x[supp]), "action": t(noisy)},
+        "is_corrupted": t(flags),
+        "test": {"obs": t(x[test]), "action": t(y[test])},
+    }
+
+
+# ---------------------------------------------------------------------------- learner
+class Classifier(L.LightningModule):
+    """MLP on the 64 pixels; weighted cross-entropy, so it is BC, NBCU or ISW-BC by its data."""
+
+    def __init__(self, hidden: int, lr: float) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(64, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 10))
+        self.lr = lr
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        per_sample = nn.functional.cross_entropy(self.net(batch["obs"]), batch["action"], reduction="none")
+        loss = weighted_mean(per_sample, batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(per_sample))
+        return loss
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam(self.parameters(), lr=self.lr)
+
+    @torch.no_grad()
+    def accuracy(self, data: dict[str, torch.Tensor]) -> float:
+        return float((self.net(data["obs"]).argmax(1) == data["action"]).float().mean())
+
+
+def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict[str, object]:
+    data = make_data(kind, rate, seed, cfg)
+    expert, supp, flags = data["expert"], data["supplementary"], data["is_corrupted"]
+    assert isinstance(expert, dict) and isinstance(supp, dict) and isinstance(flags, torch.Tensor)
+    callbacks: list[L.Callback] = []
+    disc = None
+    if method == "bc":
+        train = TensorDictDataset(expert)
+    elif method == "oracle":
+        clean = ~flags
+        train = TensorDictDataset({k: torch.cat([expert[k], supp[k][clean]]) for k in expert})
+    elif method in ("nbcu", "iswbc"):
+        train = make_union(expert, supp, is_corrupted=flags)
+        if method == "iswbc":
+            disc = DiscriminatorCallback(
+                expert, train, target_embedding="onehot", num_classes=10, schedule="pretrain",
+                pretrain_steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
+                batch_size=cfg.batch_size, clip_max=cfg.clip_max,
+                optimizer_kwargs={"lr": cfg.disc_lr, "weight_decay": cfg.disc_weight_decay}, seed=seed,
+            )
+            callbacks.append(disc)
+    else:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    L.seed_everything(seed, verbose=False)
+    model = Classifier(cfg.hidden, cfg.lr)
+    trainer = L.Trainer(
+        max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=False,
+        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=cfg.progress, callbacks=callbacks,
+    )
+    start = time.time()
+    loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
+                        generator=torch.Generator().manual_seed(seed))
+    trainer.fit(model, loader)
+    test = data["test"]
+    assert isinstance(test, dict)
+    row: dict[str, object] = {"setting": f"{kind}:{rate}", "method": method, "seed": seed,
+                              "accuracy": model.accuracy(test), "wall_s": round(time.time() - start, 2)}
+    if disc is not None:
+        m = disc.weight_metrics()
+        row |= {"ess": m["weights/ess"], "mean_w_clean": m["weights/mean_clean"],
+                "mean_w_corrupted": m["weights/mean_corrupted"], "auc_clean_vs_corrupted": m["weights/auc_clean_vs_corrupted"]}
+    return row
+
+
+# ---------------------------------------------------------------------------- table
+def summarize(rows: list[dict[str, object]], cfg: Config) -> str:
+    def ms(vals: list[float], pct: bool = True) -> str:
+        scale = 100 if pct else 1
+        if not vals:
+            return "-"
+        sd = statistics.stdev(vals) * scale if len(vals) > 1 else 0.0
+        return f"{statistics.mean(vals) * scale:.1f} ± {sd:.1f}" if pct else f"{statistics.mean(vals):.2f} ± {sd:.2f}"
+
+    lines = [
+        f"Noisy-label digits: {cfg.n_trusted} trusted samples, seeds {cfg.seeds}, {cfg.steps} steps; "
+        "test accuracy (%) on a clean split, mean ± std over seeds",
+        "",
+        "| setting | method | accuracy (%) | ESS (fraction) | mean w clean | mean w corrupted | AUC clean vs corrupted |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for setting in cfg.settings:
+        for method in cfg.methods:
+            rs = [r for r in rows if r["setting"] == setting and r["method"] == method]
+            col = lambda k: [float(r[k]) for r in rs if k in r]  # type: ignore[arg-type]  # noqa: E731
+            lines.append(
+                f"| {setting} | {method} | {ms(col('accuracy'))} | {ms(col('ess'), False)} | "
+                f"{ms(col('mean_w_clean'), False)} | {ms(col('mean_w_corrupted'), False)} | "
+                f"{ms(col('auc_clean_vs_corrupted'), False)} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, object]]:
+    cfg = Config()
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--settings", default=",".join(cfg.settings), help="kind:rate list, kind symmetric|pairflip")
+    p.add_argument("--methods", default=",".join(cfg.methods), help=f"subset of {','.join(METHODS)}")
+    p.add_argument("--seeds", default=",".join(map(str, cfg.seeds)))
+    for name in ("n_trusted", "steps", "batch_size", "disc_steps"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(cfg, name))
+    p.add_argument("--out", default=cfg.out, help="folder for results.csv and results.md")
+    p.add_argument("--no-progress", action="store_true", help="hide Lightning's progress bars")
+    a = p.parse_args(argv)
+    cfg = Config(settings=a.settings.split(","), methods=a.methods.split(","), seeds=[int(s) for s in a.seeds.split(",")],
+                 n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps, out=a.out,
+                 progress=not a.no_progress)
+    for m in cfg.methods:
+        if m not in METHODS:
+            p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    settings = []
+    for s in cfg.settings:
+        kind, _, rate = s.partition(":")
+        try:
+            settings.append((kind, float(rate)))
+        except ValueError:
+            p.error(f"a setting should look like symmetric:0.4, got {s!r}")
+    torch.set_num_threads(1)  # MLP-sized work: one thread is fastest on a small machine
+    rows = [run_one(m, k, r, seed, cfg) for k, r in settings for seed in cfg.seeds for m in cfg.methods]
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "results.csv", "w", newline="") as f:
+        keys = list(dict.fromkeys(k for r in rows for k in r))
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    table = summarize(rows, cfg)
+    (out / "results.md").write_text(table + "\n")
+    (out / "config.txt").write_text(repr(asdict(cfg)) + "\n")
+    print("\n" + table + f"\n\nwritten: {out / 'results.csv'}, {out / 'results.md'}")
+    return rows
