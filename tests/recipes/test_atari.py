@@ -203,3 +203,22 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
     mtime = os.path.getmtime(out / "results.csv")
     benchmark.main(args)
     assert os.path.getmtime(out / "results.csv") == mtime
+
+
+def test_generate_writes_replay_checkpoints_and_resumes(tmp_path):
+    pytest.importorskip("ale_py")
+    pytest.importorskip("cv2")
+    from recipes.atari import generate
+
+    args = ["--games", "Qbert", "--transitions", "6", "--random-episodes", "1", "--out", str(tmp_path)]
+    generate.main(args)
+    game = tmp_path / "Qbert"
+    scores = json.load(open(game / "scores.json"))
+    assert scores["random"]["mean"] is not None and len(scores["random"]["scores"]) == 1
+    assert {f"ckpt{c}" for c in (45, 46, 47, 48, 49)} <= set(scores)
+    data = load_setting(str(game), first=None)
+    assert len(data.union) == 30 and data.union.buffer_ranges[0] == (0, 6)
+    assert fetch_batch(data.union, torch.arange(30))["obs"].shape == (30, 4, 84, 84)
+    mtime = os.path.getmtime(game / "$store$_observation_ckpt.49.gz")
+    generate.main(args)  # every checkpoint is there: nothing is regenerated
+    assert os.path.getmtime(game / "$store$_observation_ckpt.49.gz") == mtime
