@@ -164,23 +164,47 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
         return {k: v[0] for k, v in b.items()}
 
 
+class ReplayView(Dataset[dict[str, Tensor]]):
+    """Transitions ``[start, stop)`` of a :class:`ReplayDataset`, sharing its frames (no copy)."""
+
+    def __init__(self, base: ReplayDataset, start: int, stop: int) -> None:
+        if not 0 <= start < stop <= len(base):
+            raise ValueError(f"a view needs 0 <= start < stop <= {len(base)}, got [{start}, {stop})")
+        self.base, self.start, self.stop = base, start, stop
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __getitems__(self, indices: Sequence[int] | Tensor) -> dict[str, Tensor]:
+        idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= len(self)):
+            raise IndexError(f"indices should lie in [0, {len(self)}), got [{int(idx.min())}, {int(idx.max())}]")
+        return self.base.__getitems__(idx + self.start)
+
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
+        b = self.__getitems__([int(index)])
+        return {k: v[0] for k, v in b.items()}
+
+
 class ReplayUnion(UnionDataset):
     """The union ``D_E ∪ D_S`` of replay data, fetched a whole batch at a time.
 
     The core :class:`~lightning_iswbc.UnionDataset` has no ``__getitems__``: its batches
     and the callback's full-union passes would build every 4-frame stack one sample at a
-    time. This subclass stores expert and supplementary slices in one
-    :class:`ReplayDataset` (expert first, as the core's index contract says) and answers
-    a batch of union indices with one gather.
+    time. This subclass stores expert and supplementary slices once, in one
+    :class:`ReplayDataset` (``self.all``, expert first as the core's index contract says),
+    answers a batch of union indices with one gather, and exposes the expert and
+    supplementary parts as views of it.
     """
 
     def __init__(
         self, expert: dict[str, np.ndarray], supplementary: Sequence[dict[str, np.ndarray]], is_corrupted: Tensor | None = None
     ) -> None:
-        self.expert_data = ReplayDataset([expert])
-        self.supplementary_data = ReplayDataset(supplementary)
-        super().__init__(self.expert_data, self.supplementary_data, is_corrupted)
         self.all = ReplayDataset([expert, *supplementary])
+        n_e = len(expert["action"])
+        self.expert_data = ReplayView(self.all, 0, n_e)
+        self.supplementary_data = ReplayView(self.all, n_e, len(self.all))
+        super().__init__(self.expert_data, self.supplementary_data, is_corrupted)
         # Union index ranges of each buffer, expert first: what the batch sampler splits over.
         ends = self.all.slice_ends
         self.buffer_ranges = [(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends)]
@@ -242,7 +266,7 @@ class ReplayData:
     """What one setting of one game gives the learners."""
 
     union: ReplayUnion
-    expert: ReplayDataset
+    expert: ReplayView
     num_actions: int
 
 

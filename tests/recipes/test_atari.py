@@ -109,6 +109,11 @@ def test_union_buffers_never_share_a_stack(replay_dir):
     assert px[1] == [17, 18, 19, 20]
     assert torch.equal(u[21]["obs"], b["obs"][3])
     assert data.num_actions == 9
+    # Frames are held once: the expert and supplementary parts are views of the union's store.
+    assert data.expert.base is u.all and u.supplementary_data.base is u.all
+    assert torch.equal(data.expert.__getitems__([19])["obs"], b["obs"][1:2])
+    with pytest.raises(IndexError, match=r"\[0, 20\)"):
+        data.expert.__getitems__([20])
 
 
 def test_noisy_setting_replaces_one_buffer(replay_dir):
