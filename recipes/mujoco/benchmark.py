@@ -190,8 +190,9 @@ def main(argv: list[str] | None = None) -> None:
     todo = []
     for env in args.envs.split(","):
         for setting in args.settings.split(","):
-            for method in args.methods.split(","):
-                for seed in (int(s) for s in args.seeds.split(",")):
+            # Seed-major: a grid stopped half-way has every method on the first seeds.
+            for seed in (int(s) for s in args.seeds.split(",")):
+                for method in args.methods.split(","):
                     cfg = replace(base, env=env, setting=setting, method=method, seed=seed)
                     if not run_path(args.out, cfg).exists():
                         todo.append(cfg)
