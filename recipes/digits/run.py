@@ -60,6 +60,11 @@ class Config:
     disc_weight_decay: float = 1e-4
     clip_max: float = 10.0
     """Cap on the importance weights (variance control)."""
+    disc_input: str = "pixels"
+    """``pixels``: the discriminator sees [image, one-hot label] and is fitted once
+    (``pretrain``). ``classifier``: it sees the classifier's own penultimate features
+    (shared backbone, gradient stopped) and is re-fitted every ``refresh_every`` epochs."""
+    refresh_every: int = 10
     out: str = "runs/digits"
     progress: bool = True
 
@@ -110,6 +115,9 @@ class Classifier(L.LightningModule):
         self.net = nn.Sequential(nn.Linear(64, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 10))
         self.lr = lr
 
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net[:4](x)
+
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         per_sample = nn.functional.cross_entropy(self.net(batch["obs"]), batch["action"], reduction="none")
         loss = weighted_mean(per_sample, batch)
@@ -139,7 +147,9 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
         train = make_union(expert, supp, is_corrupted=flags)
         if method == "iswbc":
             disc = DiscriminatorCallback(
-                expert, train, target_embedding="onehot", num_classes=10, schedule="pretrain",
+                expert, train, target_embedding="onehot", num_classes=10,
+                schedule="pretrain" if cfg.disc_input == "pixels" else "refresh",
+                shared_backbone=cfg.disc_input == "classifier", refresh_every_n_epochs=cfg.refresh_every,
                 pretrain_steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
                 batch_size=cfg.batch_size, clip_max=cfg.clip_max,
                 optimizer_kwargs={"lr": cfg.disc_lr, "weight_decay": cfg.disc_weight_decay}, seed=seed,

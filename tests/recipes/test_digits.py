@@ -1,0 +1,54 @@
+"""The embedded default job, run tiny."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sklearn")
+from recipes.digits.run import corrupt  # noqa: E402
+
+ROOT = Path(__file__).parents[2]
+
+
+@pytest.mark.parametrize("kind", ["symmetric", "pairflip"])
+def test_corrupt_changes_exactly_the_flagged_labels(kind: str) -> None:
+    y = np.arange(100) % 10
+    noisy, flags = corrupt(y, kind, 0.4, np.random.default_rng(0))
+    assert flags.sum() == 40
+    assert (noisy[flags] != y[flags]).all() and (noisy[~flags] == y[~flags]).all()
+    if kind == "pairflip":
+        assert (noisy[flags] == (y[flags] + 1) % 10).all()
+
+
+def test_corrupt_rejects_bad_settings() -> None:
+    with pytest.raises(ValueError, match="noise kind"):
+        corrupt(np.zeros(3, dtype=int), "gaussian", 0.1, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="noise rate"):
+        corrupt(np.zeros(3, dtype=int), "symmetric", 1.5, np.random.default_rng(0))
+
+
+def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "recipes.digits", "--settings", "pairflip:0.6", "--seeds", "0", "--steps", "60",
+           "--disc-steps", "60", "--no-progress", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = list(csv.DictReader(open(tmp_path / "results.csv")))
+    assert [r["method"] for r in rows] == ["bc", "nbcu", "iswbc", "oracle"]
+    assert all(0 <= float(r["accuracy"]) <= 1 for r in rows)
+    assert float(rows[2]["mean_w_clean"]) > float(rows[2]["mean_w_corrupted"])
+    assert "| pairflip:0.6 | iswbc |" in (tmp_path / "results.md").read_text()
+    assert "| pairflip:0.6 | iswbc |" in proc.stdout
+
+
+def test_job_rejects_unknown_method() -> None:
+    cmd = [sys.executable, "-m", "recipes.digits", "--methods", "magic"]
+    proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "unknown method 'magic'" in proc.stderr
