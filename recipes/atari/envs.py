@@ -24,7 +24,9 @@ def make_env(game: str, *, seed: int = 0, stack: bool = True, sticky: float = 0.
 
     gym.register_envs(ale_py)
     env = gym.make(f"ALE/{game}-v5", frameskip=1, repeat_action_probability=sticky, full_action_space=False)
-    env = AtariPreprocessing(env, noop_max=0, frame_skip=4, screen_size=84, grayscale_obs=True, terminal_on_life_loss=False)
+    env = AtariPreprocessing(
+        env, noop_max=0, frame_skip=4, screen_size=84, grayscale_obs=True, terminal_on_life_loss=False
+    )
     if stack:
         env = FrameStackObservation(env, 4, padding_type="zero")
     env.reset(seed=seed)
@@ -41,7 +43,9 @@ def num_actions(game: str) -> int:
 
 
 @torch.no_grad()
-def evaluate(policy: torch.nn.Module, game: str, *, episodes: int = 10, max_steps: int = MAX_EPISODE_STEPS, seed: int = 0) -> list[float]:
+def evaluate(
+    policy: torch.nn.Module, game: str, *, episodes: int = 10, max_steps: int = MAX_EPISODE_STEPS, seed: int = 0
+) -> list[float]:
     """Raw game scores of ``policy`` acting greedily (argmax of its logits), one per episode.
 
     ``policy(obs)`` takes ``uint8 [n, 4, 84, 84]`` and returns logits ``[n, actions]``.

@@ -120,7 +120,10 @@ def main(argv: list[str] | None = None) -> None:
         directory = os.path.join(args.out, game)
         os.makedirs(directory, exist_ok=True)
         path = os.path.join(directory, "scores.json")
-        scores = json.load(open(path)) if os.path.exists(path) else {}
+        scores = {}
+        if os.path.exists(path):
+            with open(path) as f:
+                scores = json.load(f)
         if "random" not in scores:
             s = random_scores(game, episodes=args.random_episodes, seed=args.seed)
             scores["random"] = {"scores": s, "mean": float(np.mean(s))}
@@ -132,13 +135,22 @@ def main(argv: list[str] | None = None) -> None:
             d = generate_source(game, src, args.transitions, seed=args.seed)
             write_checkpoint(directory, src.ckpt, d["observation"], d["action"], d["reward"], d["terminal"])
             mean = float(np.mean(d["scores"])) if d["scores"] else None
-            scores[key] = {**asdict(src), "scores": d["scores"], "mean": mean, "partial_score": d["partial_score"],
-                           "transitions": args.transitions, "steps_per_s": args.transitions / (time.time() - t0)}
+            scores[key] = {
+                **asdict(src),
+                "scores": d["scores"],
+                "mean": mean,
+                "partial_score": d["partial_score"],
+                "transitions": args.transitions,
+                "steps_per_s": args.transitions / (time.time() - t0),
+            }
             with open(path + ".tmp", "w") as f:
                 json.dump(scores, f, indent=1)
             os.replace(path + ".tmp", path)
-            print(f"{game} ckpt {src.ckpt}: mean score {mean} over {len(d['scores'])} episodes, "
-                  f"{scores[key]['steps_per_s']:.1f} steps/s", flush=True)
+            print(
+                f"{game} ckpt {src.ckpt}: mean score {mean} over {len(d['scores'])} episodes, "
+                f"{scores[key]['steps_per_s']:.1f} steps/s",
+                flush=True,
+            )
         with open(path + ".tmp", "w") as f:
             json.dump(scores, f, indent=1)
         os.replace(path + ".tmp", path)

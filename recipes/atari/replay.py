@@ -198,7 +198,10 @@ class ReplayUnion(UnionDataset):
     """
 
     def __init__(
-        self, expert: dict[str, np.ndarray], supplementary: Sequence[dict[str, np.ndarray]], is_corrupted: Tensor | None = None
+        self,
+        expert: dict[str, np.ndarray],
+        supplementary: Sequence[dict[str, np.ndarray]],
+        is_corrupted: Tensor | None = None,
     ) -> None:
         self.all = ReplayDataset([expert, *supplementary])
         n_e = len(expert["action"])
@@ -207,7 +210,7 @@ class ReplayUnion(UnionDataset):
         super().__init__(self.expert_data, self.supplementary_data, is_corrupted)
         # Union index ranges of each buffer, expert first: what the batch sampler splits over.
         ends = self.all.slice_ends
-        self.buffer_ranges = [(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends)]
+        self.buffer_ranges = [(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
 
     def __getitems__(self, indices: Sequence[int] | Tensor) -> dict[str, Tensor]:
         idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
@@ -256,7 +259,9 @@ class SplitBatchSampler(Sampler[list[int]]):
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
         for _ in range(self.num_batches):
-            parts = [a + torch.randint(b - a, (c,), generator=g) for (a, b), c in zip(self.ranges, self.counts)]
+            parts = [
+                a + torch.randint(b - a, (c,), generator=g) for (a, b), c in zip(self.ranges, self.counts, strict=True)
+            ]
             yield torch.cat(parts).tolist()
 
 
@@ -294,13 +299,15 @@ def load_setting(
     if setting not in ("full_replay", "noisy_expert"):
         raise ValueError(f"`setting` should be 'full_replay' or 'noisy_expert', got {setting!r}")
     if setting == "noisy_expert" and noisy_ckpt not in supplementary_ckpts:
-        raise ValueError(f"`noisy_ckpt` {noisy_ckpt} should be one of the supplementary checkpoints {list(supplementary_ckpts)}")
+        raise ValueError(
+            f"`noisy_ckpt` {noisy_ckpt} should be one of the supplementary checkpoints {list(supplementary_ckpts)}"
+        )
     expert = read_checkpoint(directory, expert_ckpt, first)
     supp = [read_checkpoint(directory, c, first) for c in supplementary_ckpts]
     if num_actions is None:
         num_actions = 1 + int(max(int(s["action"].max()) for s in [expert, *supp]))
     flags = []
-    for c, s in zip(supplementary_ckpts, supp):
+    for c, s in zip(supplementary_ckpts, supp, strict=True):
         noisy = setting == "noisy_expert" and c == noisy_ckpt
         if noisy:
             rng = np.random.default_rng([seed, c])

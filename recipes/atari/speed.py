@@ -18,9 +18,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import batch_collate
-from recipes.atari.replay import BYTES_PER_TRANSITION, ReplayUnion, SplitBatchSampler
+from recipes.atari.replay import BYTES_PER_TRANSITION, ReplayData, ReplayUnion, SplitBatchSampler
 from recipes.atari.train import AtariPolicy, Config, weighting_callback
-from recipes.atari.replay import ReplayData
 
 
 class _Clock(L.Callback):
@@ -56,8 +55,8 @@ def measure(method: str, synthetic: bool, data: ReplayData, batch_size: int, ste
     policy = AtariPolicy(data.num_actions, l2=1e-4 if method == "iswbc" else 0.0)
     clock = _Clock(warmup=3)
     cb = weighting_callback(cfg, data)
-    trainer = L.Trainer(max_steps=cfg.steps, accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False,
+    trainer = L.Trainer(max_steps=cfg.steps, accelerator=accelerator, devices=1, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                         callbacks=[clock] + ([cb] if cb else []))  # fmt: skip
     ranges = [(0, len(data.expert))] if method == "bc" else data.union.buffer_ranges
     ds = data.expert if method == "bc" else data.union
@@ -66,7 +65,11 @@ def measure(method: str, synthetic: bool, data: ReplayData, batch_size: int, ste
         device = torch.device("cuda" if accelerator != "cpu" and torch.cuda.is_available() else "cpu")
         b = {k: v.to(device) for k, v in ds.__getitems__(next(iter(sampler))).items()}
         # The same ready batch every step: no indexing, no stacking, no host-to-device copy.
-        loader = DataLoader([b] * cfg.steps, batch_size=None, collate_fn=lambda x: {k: v.clone() if k == "index" else v for k, v in x.items()})
+        loader = DataLoader(
+            [b] * cfg.steps,
+            batch_size=None,
+            collate_fn=lambda x: {k: v.clone() if k == "index" else v for k, v in x.items()},
+        )
     else:
         loader = DataLoader(ds, batch_sampler=sampler, collate_fn=batch_collate)
     trainer.fit(policy, loader)

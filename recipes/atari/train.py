@@ -25,7 +25,13 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 import lightning_iswbc
-from lightning_iswbc import Discriminator, DiscriminatorCallback, RandomProjectionEmbedding, batch_collate, weighted_mean
+from lightning_iswbc import (
+    Discriminator,
+    DiscriminatorCallback,
+    RandomProjectionEmbedding,
+    batch_collate,
+    weighted_mean,
+)
 from recipes.atari.envs import MAX_EPISODE_STEPS, evaluate
 from recipes.atari.replay import ReplayData, SplitBatchSampler, load_setting
 
@@ -144,7 +150,9 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
         )  # fmt: skip
     if cfg.method == "iswbc_cnn":
         torch.manual_seed(cfg.seed + 1)
-        disc = Discriminator(512, RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden, encoder=NatureCNN())
+        disc = Discriminator(
+            512, RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden, encoder=NatureCNN()
+        )
         return DiscriminatorCallback(
             data.expert, data.union, **common, discriminator=disc, schedule="joint",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
@@ -198,7 +206,9 @@ def run(cfg: Config) -> dict:
     t0 = time.perf_counter()
     trainer.fit(policy, train_loader(cfg, data))
     train_s = time.perf_counter() - t0
-    scores = evaluate(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed)
+    scores = evaluate(
+        policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed
+    )
     row = {
         "game": cfg.game, "setting": cfg.setting, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
         "batch_size": cfg.batch_size, "score": float(np.mean(scores)), "episodes": len(scores),

@@ -66,7 +66,9 @@ def test_read_first_k_and_errors(replay_dir, tmp_path):
     with pytest.raises(FileNotFoundError, match=r"observation_ckpt\.3\.gz"):
         read_checkpoint(str(replay_dir), 3)
     with pytest.raises(ValueError, match="single frames"):
-        write_checkpoint(str(tmp_path / "x"), 0, np.zeros((2, 84, 84, 4), np.uint8), np.zeros(2), np.zeros(2), np.zeros(2))
+        write_checkpoint(
+            str(tmp_path / "x"), 0, np.zeros((2, 84, 84, 4), np.uint8), np.zeros(2), np.zeros(2), np.zeros(2)
+        )
     # A pickled object array is refused: replay files are data, never code.
     bad = tmp_path / "bad"
     _write(bad, 1, 5)
@@ -152,6 +154,7 @@ def test_split_batch_sampler_is_even_and_deterministic():
         SplitBatchSampler([(3, 3)], batch_size=1, num_batches=1)
 
 
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log\(\)`")
 def test_policy_normalises_uint8_and_exposes_features():
     from recipes.atari.train import AtariPolicy
 
@@ -186,7 +189,7 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
     game = tmp_path / "data" / "MsPacman"
     for c in (45, 46, 47, 48, 49):
         _write(game, c, 30, terminal_at=(12,))
-    json.dump({"random": {"mean": 100.0}, "ckpt49": {"mean": 1100.0}}, open(game / "scores.json", "w"))
+    (game / "scores.json").write_text(json.dumps({"random": {"mean": 100.0}, "ckpt49": {"mean": 1100.0}}))
     out = tmp_path / "out"
     args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc", "--seeds", "0",
             "--steps", "2", "--batch-size", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
@@ -196,7 +199,8 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     import csv
 
-    rows = list(csv.DictReader(open(out / "results.csv")))
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
     assert [(r["method"], r["setting"]) for r in rows] == [("bc", "noisy_expert"), ("iswbc", "noisy_expert")]
     assert float(rows[1]["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in rows[1]
     table = (out / "results.md").read_text()
@@ -218,7 +222,7 @@ def test_generate_writes_replay_checkpoints_and_resumes(tmp_path):
     args = ["--games", "Qbert", "--transitions", "6", "--random-episodes", "1", "--out", str(tmp_path)]
     generate.main(args)
     game = tmp_path / "Qbert"
-    scores = json.load(open(game / "scores.json"))
+    scores = json.loads((game / "scores.json").read_text())
     assert scores["random"]["mean"] is not None and len(scores["random"]["scores"]) == 1
     assert {f"ckpt{c}" for c in (45, 46, 47, 48, 49)} <= set(scores)
     data = load_setting(str(game), first=None)
