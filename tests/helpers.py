@@ -23,7 +23,12 @@ class TinyClassifier(L.LightningModule):
     def features(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x)
 
+    def log_prob(self, batch: dict) -> torch.Tensor:
+        logits = self.out(self.features(batch["obs"]))
+        return -nn.functional.cross_entropy(logits, batch["action"], reduction="none")
+
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        self.last_batch = batch
         if "weight" in batch:
             self.seen_weights.append(batch["weight"].detach().cpu())
         logits = self.out(self.features(batch["obs"]))

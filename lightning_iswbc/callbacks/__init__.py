@@ -2,5 +2,6 @@
 
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.callbacks.discriminator import DiscriminatorCallback
+from lightning_iswbc.callbacks.dwbc import DWBCCallback, DWBCDiscriminator
 
-__all__ = ["DiscriminatorCallback", "WeightingCallback"]
+__all__ = ["DWBCCallback", "DWBCDiscriminator", "DiscriminatorCallback", "WeightingCallback"]

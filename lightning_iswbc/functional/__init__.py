@@ -1,5 +1,6 @@
 """Pure tensor maths of importance-weighted learning: no Lightning, no state."""
 
+from lightning_iswbc.functional.dwbc import dwbc_discriminator_loss, dwbc_weights
 from lightning_iswbc.functional.losses import (
     discriminator_accuracy,
     discriminator_loss,
@@ -21,6 +22,8 @@ __all__ = [
     "density_ratio_from_logits",
     "discriminator_accuracy",
     "discriminator_loss",
+    "dwbc_discriminator_loss",
+    "dwbc_weights",
     "effective_sample_size",
     "gradient_penalty_interpolates",
     "gradient_penalty_points",

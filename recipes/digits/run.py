@@ -53,14 +53,14 @@ class Config:
     batch_size: int = 64
     lr: float = 1e-3
     hidden: int = 256
-    disc_steps: int = 2000
+    disc_steps: int = 300
     """Discriminator steps before the classifier trains (the ``pretrain`` schedule)."""
     disc_lr: float = 1e-3
     disc_hidden: int = 256
     disc_weight_decay: float = 1e-4
     clip_max: float = 10.0
     """Cap on the importance weights (variance control)."""
-    disc_input: str = "pixels"
+    disc_input: str = "classifier"
     """``pixels``: the discriminator sees [image, one-hot label] and is fitted once
     (``pretrain``). ``classifier``: it sees the classifier's own penultimate features
     (shared backbone, gradient stopped) and is re-fitted every ``refresh_every`` epochs."""
