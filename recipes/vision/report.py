@@ -1,0 +1,119 @@
+"""Outputs shared by the two vision commands: resumable ``results.csv``, Markdown tables
+(mean ± std over seeds), and weight histograms per source."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+PAPER_TABLE4 = {
+    "bc": (89.31, 55.80, 90.14, 85.61, 96.19, 87.58, 84.10),
+    "nbcu": (89.16, 56.32, 88.29, 84.78, 95.31, 87.57, 83.57),
+    "dwbc": (90.00, 57.44, 90.89, 85.09, 96.35, 88.86, 84.77),
+    "iswbc": (90.86, 57.52, 91.78, 84.97, 96.56, 89.63, 85.22),
+}
+"""The paper's Table 4: test accuracy (%) per trusted domain (clipart, infograph, painting,
+quickdraw, real, sketch) and the average; its ± values are all <= 0.09."""
+
+METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc": "ISW-BC"}
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """Rows of an existing ``results.csv`` (empty list when there is none)."""
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def append_row(path: Path, row: dict[str, object]) -> None:
+    """Append one run; the header is written with the first row. Each run is one line,
+    flushed at once, so an interrupted benchmark resumes where it stopped."""
+    new = not path.is_file()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def accuracy_table(rows: list[dict[str, str]], columns: Sequence[str], methods: Sequence[str],
+                   column_key: str = "trusted") -> str:
+    """Methods × columns of test accuracy (%), mean ± std over seeds, and the average of the means."""
+    body = []
+    for m in methods:
+        cells, means = [METHOD_NAMES.get(m, m)], []
+        for c in columns:
+            acc = [100 * float(r["accuracy"]) for r in rows if r["method"] == m and r[column_key] == c]
+            if acc:
+                means.append(float(np.mean(acc)))
+                cells.append(f"{np.mean(acc):.2f} ± {np.std(acc):.2f} (n={len(acc)})")
+            else:
+                cells.append("–")
+        cells.append(f"{np.mean(means):.2f}" if len(means) == len(columns) else "–")
+        body.append(cells)
+    return markdown(["method", *columns, "Avg"], body)
+
+
+def paper_table() -> str:
+    cols = ["Clipart", "Infograph", "Painting", "Quickdraw", "Real", "Sketch", "Avg"]
+    return markdown(["method (paper)", *cols],
+                    [[METHOD_NAMES[m], *[f"{v:.2f}" for v in vals]] for m, vals in PAPER_TABLE4.items()])
+
+
+def mean_weight_table(weights: dict[str, list[tuple[np.ndarray, np.ndarray]]], sources: Sequence[str]) -> str:
+    """Mean ISW-BC weight per source (rows: trusted domain), averaged over seeds.
+
+    Args:
+        weights: trusted domain -> list over seeds of (weights, source of each sample).
+        sources: column order.
+    """
+    body = []
+    for trusted, runs in weights.items():
+        cells = [trusted]
+        for s in sources:
+            vals = [float(w[g == s].mean()) for w, g in runs if (g == s).any()]
+            cells.append(f"{np.mean(vals):.3g}" if vals else "–")
+        body.append(cells)
+    return markdown(["trusted \\ source", *sources], body)
+
+
+def plot_weight_histograms(weights: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str) -> None:
+    """One panel per trusted domain (or data set): a histogram of log10 weights per source.
+
+    Args:
+        weights: panel name -> (weights of one seed, source of each sample).
+        path: the PNG to write.
+        title: the figure's title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(weights)
+    cols = min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, (panel, (w, g)) in zip(axes.flat, weights.items()):
+        lw = np.log10(np.clip(w, 1e-4, None))
+        bins = np.linspace(lw.min(), max(lw.max(), lw.min() + 1e-3), 30)
+        for s in sorted(set(g.tolist()), key=lambda s: (s != "trusted", s)):
+            ax.hist(lw[g == s], bins=bins, histtype="step", lw=1.5, label=s, density=True)
+        ax.set_title(f"trusted: {panel}")
+        ax.set_xlabel("log10 weight (floored at 1e-4)")
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

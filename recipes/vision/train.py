@@ -1,0 +1,207 @@
+"""Classifier on frozen features, and one run of BC / NBCU / DWBC / ISW-BC.
+
+Classification is imitation with horizon 1: the input is a feature vector, the "action" a
+label, the trusted (expert) data a domain or a clean subset, the supplementary data the rest.
+The classifier reduces its per-sample cross-entropy with :func:`lightning_iswbc.weighted_mean`,
+so it is BC on trusted data, NBCU on the union, ISW-BC with the
+:class:`~lightning_iswbc.DiscriminatorCallback` (paper protocol: ``schedule="pretrain"``,
+fitted first, frozen, every union weight computed once), and DWBC with ``DWBCCallback``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import lightning.pytorch as pl
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.data import DataLoader
+
+from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union, weighted_mean
+
+METHODS = ("bc", "nbcu", "dwbc", "iswbc")
+"""Methods of the tables, in the paper's row order (DemoDICE has no classification form)."""
+
+
+def has_dwbc() -> bool:
+    """Whether the installed core package has ``DWBCCallback`` yet."""
+    import lightning_iswbc.callbacks as callbacks
+
+    return hasattr(callbacks, "DWBCCallback")
+
+
+def drop_unavailable(methods: tuple[str, ...]) -> tuple[str, ...]:
+    """``methods`` without ``dwbc`` when the core package lacks ``DWBCCallback``, saying so."""
+    if "dwbc" in methods and not has_dwbc():
+        print("*** dwbc skipped: lightning_iswbc.callbacks.DWBCCallback is not in this version of the package ***",
+              flush=True)
+        return tuple(m for m in methods if m != "dwbc")
+    return methods
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Classifier and discriminator settings (defaults: the paper's Appendix H.1.3).
+
+    Attributes:
+        epochs: classifier epochs (paper: 100).
+        batch_size: classifier and discriminator batch size (paper: 100).
+        lr: SGD learning rate of both networks (paper: 0.01), momentum 0.9.
+        momentum: SGD momentum.
+        weight_decay: SGD weight decay (paper: 5e-4).
+        hidden_sizes: classifier hidden layers (paper: two of 512).
+        disc_epochs: discriminator pre-training epochs over the union (paper: 100), then frozen.
+        disc_hidden_sizes: discriminator hidden layers (paper: 1024, 1024).
+        embedding_dim: width of the frozen random projection of the label (paper: 512).
+        clip_max: cap on the ISW-BC weights (the published code: 10).
+        clip_min: weights ``<= clip_min`` become 0. The published code's clip line zeroed
+            every weight below 0.9 by an operator-precedence slip; that is *not* the
+            default here, set ``clip_min=0.9`` to study it.
+        standardize: z-score the features with the union's mean and std before both
+            networks (helps the random-init stand-in backbone; harmless on ResNet features).
+        dwbc_alpha: DWBC's alpha (Xu et al.: 7.5).
+        dwbc_eta: DWBC's eta, the positive-unlabelled class prior (0.5).
+        accelerator: Lightning accelerator (``"auto"``: a GPU when there is one).
+        progress: Lightning's progress bar.
+    """
+
+    epochs: int = 100
+    batch_size: int = 100
+    lr: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 5e-4
+    hidden_sizes: tuple[int, ...] = (512, 512)
+    disc_epochs: int = 100
+    disc_hidden_sizes: tuple[int, ...] = (1024, 1024)
+    embedding_dim: int = 512
+    clip_max: float | None = 10.0
+    clip_min: float | None = None
+    standardize: bool = True
+    dwbc_alpha: float = 7.5
+    dwbc_eta: float = 0.5
+    accelerator: str = "auto"
+    progress: bool = False
+
+
+class FeatureClassifier(pl.LightningModule):
+    """MLP on frozen features; per-sample cross-entropy reduced with the batch's ``weight``."""
+
+    def __init__(self, in_dim: int, num_classes: int, cfg: TrainConfig) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = in_dim
+        for h in cfg.hidden_sizes:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        self.net = nn.Sequential(*layers, nn.Linear(d, num_classes))
+        self.cfg = cfg
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+    def log_prob(self, batch: dict[str, Tensor]) -> Tensor:
+        """Per-sample ``log p(label | features)``: what DWBC's discriminator reads."""
+        return -F.cross_entropy(self(batch["features"]), batch["label"], reduction="none")
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        loss = weighted_mean(-self.log_prob(batch), batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["label"]))
+        return loss
+
+    def configure_optimizers(self):  # noqa: ANN201 (Lightning's optimiser config)
+        opt = torch.optim.SGD(self.parameters(), lr=self.cfg.lr, momentum=self.cfg.momentum,
+                              weight_decay=self.cfg.weight_decay)
+        # The published scripts anneal the learning rate with a cosine over the epochs.
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, self.cfg.epochs))
+        return [opt], [sched]
+
+
+@dataclass
+class RunResult:
+    """What one run returns.
+
+    Attributes:
+        accuracy: test accuracy in [0, 1].
+        weights: ISW-BC / DWBC weight of every union sample (trusted first), or ``None``.
+        metrics: weight and discriminator metrics (``weights/...``, ``disc/...``).
+        seconds: wall time of the run.
+    """
+
+    accuracy: float
+    weights: Tensor | None
+    metrics: dict[str, float]
+    seconds: float
+
+
+def _sgd_kwargs(cfg: TrainConfig) -> dict[str, float]:
+    return {"lr": cfg.lr, "momentum": cfg.momentum, "weight_decay": cfg.weight_decay}
+
+
+def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_classes: int, cfg: TrainConfig,
+                        seed: int):  # noqa: ANN001, ANN202
+    steps = cfg.disc_epochs * math.ceil(len(union) / cfg.batch_size)
+    if method == "iswbc":
+        return DiscriminatorCallback(
+            expert, union, input_key="features", target_key="label", target_embedding="random_projection",
+            num_classes=num_classes, embedding_dim=cfg.embedding_dim, hidden_sizes=cfg.disc_hidden_sizes,
+            schedule="pretrain", pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
+            clip_min=cfg.clip_min, optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
+    try:  # DWBC lives in the core package once the lead developer has landed it
+        from lightning_iswbc.callbacks import DWBCCallback  # type: ignore[attr-defined]
+    except ImportError as err:
+        raise NotImplementedError(
+            "method 'dwbc' needs lightning_iswbc.callbacks.DWBCCallback, which this version of the "
+            "package does not have yet; run with --methods bc,nbcu,iswbc") from err
+    return DWBCCallback(expert, union, input_key="features", target_key="label",
+                        target_embedding="random_projection", num_classes=num_classes,
+                        embedding_dim=cfg.embedding_dim, alpha=cfg.dwbc_alpha, eta=cfg.dwbc_eta,
+                        batch_size=cfg.batch_size, optimizer_class=torch.optim.SGD,
+                        optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
+
+
+def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, Tensor],
+               test: dict[str, Tensor], num_classes: int, cfg: TrainConfig, seed: int,
+               is_corrupted: Tensor | None = None) -> RunResult:
+    """Train one classifier and return its test accuracy (and the weights, if any).
+
+    Args:
+        method: ``"bc"`` (trusted only), ``"nbcu"`` (union, weight 1), ``"iswbc"``, ``"dwbc"``.
+        expert, supplementary, test: dicts with ``features [n, d]`` and ``label [n]``.
+        num_classes: number of labels.
+        cfg: settings.
+        seed: seeds the classifier, the data order and the discriminator.
+        is_corrupted: optional flags over the supplementary samples (weight diagnostics only).
+    """
+    if method not in METHODS:
+        raise ValueError(f"`method` should be one of {list(METHODS)}, got {method!r}")
+    start = time.perf_counter()
+    if cfg.standardize:  # union statistics: the test split is never looked at
+        allx = torch.cat([expert["features"], supplementary["features"]])
+        mu, sd = allx.mean(0), allx.std(0).clamp_min(1e-6)
+        expert, supplementary, test = ({"features": (d["features"] - mu) / sd, "label": d["label"]}
+                                       for d in (expert, supplementary, test))
+    pl.seed_everything(seed, verbose=False)
+    data = TensorDictDataset(expert) if method == "bc" else make_union(expert, supplementary,
+                                                                         is_corrupted=is_corrupted)
+    callbacks = [] if method in ("bc", "nbcu") else [_weighting_callback(method, expert, data, num_classes, cfg, seed)]
+    loader = DataLoader(data, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
+                        generator=torch.Generator().manual_seed(seed))
+    model = FeatureClassifier(expert["features"].shape[1], num_classes, cfg)
+    trainer = pl.Trainer(max_epochs=cfg.epochs, accelerator=cfg.accelerator, devices=1, logger=False,
+                         enable_checkpointing=False, enable_model_summary=False,
+                         enable_progress_bar=cfg.progress, callbacks=callbacks)
+    trainer.fit(model, loader)
+    model.eval()
+    with torch.no_grad():
+        pred = model.to("cpu")(test["features"]).argmax(1)
+    acc = float((pred == test["label"]).float().mean())
+    weights, metrics = None, {}
+    if callbacks:
+        cb = callbacks[0]
+        weights = cb.weights
+        disc = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("disc/")}
+        metrics = {**cb.weight_metrics(), **disc}
+    return RunResult(acc, weights, metrics, time.perf_counter() - start)
