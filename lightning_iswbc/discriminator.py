@@ -92,6 +92,8 @@ class RandomProjectionEmbedding(TargetEmbedding):
         seed: seed of the projection, so that a run can be repeated.
     """
 
+    projection: Tensor
+
     def __init__(self, num_classes: int, dim: int = 512, seed: int = 0) -> None:
         super().__init__()
         if num_classes < 2:

@@ -31,7 +31,7 @@ from recipes.vision.data import (  # noqa: E402
     split_by_group,
 )
 from recipes.vision.features import BackboneSpec, cache_key, extract_features  # noqa: E402
-from recipes.vision.train import TrainConfig, run_method  # noqa: E402
+from recipes.vision.train import TrainConfig, has_dwbc, run_method  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = BackboneSpec(name="resnet18", pretrained=False, image_size=16)
@@ -184,10 +184,12 @@ def _blobs(n: int, shift: float, seed: int, flip: float = 0.0) -> dict[str, torc
     return {"features": x, "label": y}
 
 
-@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc"])
+@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "dwbc"])
 def test_run_method_learns_and_weights_the_union(method: str) -> None:
+    if method == "dwbc" and not has_dwbc():
+        pytest.skip("lightning_iswbc.callbacks has no DWBCCallback yet")
     cfg = TrainConfig(epochs=15, disc_epochs=15, batch_size=32, hidden_sizes=(32,), disc_hidden_sizes=(64,),
-                      embedding_dim=8, accelerator="cpu")
+                      embedding_dim=8, accelerator="cpu", dwbc_update_every=1)
     expert, supp, test = _blobs(60, 0.0, 0), _blobs(200, 3.0, 1, flip=0.5), _blobs(200, 0.0, 2)
     r = run_method(method, expert, supp, test, 3, cfg, seed=0)
     assert r.accuracy > 0.6
