@@ -50,6 +50,7 @@ class Config:
         train: classifier / discriminator settings.
         cache_dir: feature cache (default: ``<out>/feature_cache``).
         standin_image_size: side of the stand-in's rendered digits.
+        standin_per_domain: digits per stand-in domain (default: all, about 300).
     """
 
     data_root: Path | None
@@ -62,6 +63,7 @@ class Config:
     train: TrainConfig = TrainConfig()
     cache_dir: Path | None = None
     standin_image_size: int = 32
+    standin_per_domain: int | None = None
 
 
 STANDIN_BACKBONE = BackboneSpec(name="resnet18", pretrained=False, image_size=64)
@@ -85,7 +87,7 @@ def load(cfg: Config) -> tuple[str, object, np.ndarray, list[str]]:
             print(f"--data-root {cfg.data_root} has none of the DomainNet folders {list(DOMAINNET_DOMAINS)}",
                   file=sys.stderr)
         print(STANDIN_BANNER, flush=True)
-        images = digits_domains(size=cfg.standin_image_size)
+        images = digits_domains(size=cfg.standin_image_size, per_domain=cfg.standin_per_domain)
         domains = sorted(set(images.groups), key=images.groups.index)
         name = "standin-digits"
     return name, images, split_by_group(images.groups, 0.2, cfg.split_seed), domains
@@ -176,7 +178,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--clip-min", type=float, default=None, help="0.9 reproduces the published clip slip")
     p.add_argument("--cache-dir", type=Path, default=None)
     p.add_argument("--progress", action="store_true", help="Lightning progress bars")
-    p.add_argument("--quick", action="store_true", help="tiny: 2 domains, 2 epochs, 16px (a smoke test)")
+    p.add_argument("--quick", action="store_true", help="tiny: 2 trusted domains, 40 digits a domain, 2 epochs, 16px (a smoke test)")
     a = p.parse_args(argv)
     data_root = a.data_root if a.data_root and str(a.data_root).strip() else None
     real = is_domainnet(data_root)
@@ -188,7 +190,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     if a.quick:
         backbone, train = replace(backbone, image_size=16), replace(train, epochs=2, disc_epochs=1)
         cfg = replace(cfg, domains=cfg.domains or (("clipart", "real") if real else ("plain", "inverted")),
-                      standin_image_size=8)
+                      standin_image_size=8, standin_per_domain=40)
     backbone = replace(backbone, name=a.backbone or backbone.name, pretrained=backbone.pretrained and not a.no_pretrained,
                        image_size=a.image_size or backbone.image_size)
     train = replace(train, epochs=a.epochs or train.epochs, disc_epochs=a.disc_epochs or train.disc_epochs,

@@ -284,12 +284,14 @@ def _render(digit: np.ndarray, style: str, size: int, rng: np.random.Generator) 
     return (rgb * 255).round().astype(np.uint8)
 
 
-def digits_domains(size: int = 32, styles: Sequence[str] = STANDIN_STYLES, seed: int = 0) -> ImageSet:
+def digits_domains(size: int = 32, styles: Sequence[str] = STANDIN_STYLES, seed: int = 0,
+                   per_domain: int | None = None) -> ImageSet:
     """The offline stand-in for DomainNet: scikit-learn's 1797 digits, split at random into
     ``len(styles)`` disjoint parts, each drawn in one style (its "domain").
 
     Not DomainNet: 10 digit classes, about 300 small images per domain, shifts made by hand
     (inversion, blur, noise, scale/position, colour). It exercises the same code path.
+    ``per_domain`` keeps only the first that many digits of each part (smoke tests).
     """
     from sklearn.datasets import load_digits
 
@@ -302,7 +304,7 @@ def digits_domains(size: int = 32, styles: Sequence[str] = STANDIN_STYLES, seed:
     part = np.array_split(order, len(styles))
     images, labels, ids, groups = [], [], [], []
     for style, members in zip(styles, part):
-        for i in np.sort(members):
+        for i in np.sort(members)[:per_domain]:
             images.append(_render(digits.images[i], style, size, rng))
             labels.append(int(digits.target[i]))
             ids.append(f"digits/{style}/{i:04d}")

@@ -20,7 +20,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union, weighted_mean
+from lightning_iswbc import (
+    DiscriminatorCallback,
+    RandomProjectionEmbedding,
+    TensorDictDataset,
+    batch_collate,
+    make_union,
+    weighted_mean,
+)
 
 METHODS = ("bc", "nbcu", "dwbc", "iswbc")
 """Methods of the tables, in the paper's row order (DemoDICE has no classification form)."""
@@ -64,6 +71,8 @@ class TrainConfig:
             networks (helps the random-init stand-in backbone; harmless on ResNet features).
         dwbc_alpha: DWBC's alpha (Xu et al.: 7.5).
         dwbc_eta: DWBC's eta, the positive-unlabelled class prior (0.5).
+        dwbc_update_every: DWBC discriminator update period in steps. Xu et al. update every
+            100 steps over 5e5; a classifier here takes ~1e3 steps in all, so every step.
         accelerator: Lightning accelerator (``"auto"``: a GPU when there is one).
         progress: Lightning's progress bar.
     """
@@ -82,6 +91,7 @@ class TrainConfig:
     standardize: bool = True
     dwbc_alpha: float = 7.5
     dwbc_eta: float = 0.5
+    dwbc_update_every: int = 1
     accelerator: str = "auto"
     progress: bool = False
 
@@ -149,17 +159,18 @@ def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_class
             num_classes=num_classes, embedding_dim=cfg.embedding_dim, hidden_sizes=cfg.disc_hidden_sizes,
             schedule="pretrain", pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
             clip_min=cfg.clip_min, optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
-    try:  # DWBC lives in the core package once the lead developer has landed it
-        from lightning_iswbc.callbacks import DWBCCallback  # type: ignore[attr-defined]
-    except ImportError as err:
+    if not has_dwbc():
         raise NotImplementedError(
             "method 'dwbc' needs lightning_iswbc.callbacks.DWBCCallback, which this version of the "
-            "package does not have yet; run with --methods bc,nbcu,iswbc") from err
-    return DWBCCallback(expert, union, input_key="features", target_key="label",
-                        target_embedding="random_projection", num_classes=num_classes,
-                        embedding_dim=cfg.embedding_dim, alpha=cfg.dwbc_alpha, eta=cfg.dwbc_eta,
-                        batch_size=cfg.batch_size, optimizer_class=torch.optim.SGD,
-                        optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
+            "package does not have; run with --methods bc,nbcu,iswbc")
+    from lightning_iswbc.callbacks import DWBCCallback
+
+    # The label embedding is passed as a module: given the string, DWBCCallback sizes the
+    # random projection by the label's numel (1 for a class index), not by `embedding_dim`.
+    emb = RandomProjectionEmbedding(num_classes, dim=cfg.embedding_dim, seed=seed)
+    return DWBCCallback(expert, union, input_key="features", target_key="label", target_embedding=emb,
+                        num_classes=num_classes, alpha=cfg.dwbc_alpha, eta=cfg.dwbc_eta,
+                        update_every=cfg.dwbc_update_every, seed=seed)
 
 
 def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, Tensor],

@@ -214,7 +214,7 @@ def _run(args: list[str]) -> subprocess.CompletedProcess:
     return proc
 
 
-def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path) -> None:
+def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "bench"
     proc = _run(["recipes.vision.benchmark", "--quick", "--out", str(out), "--seeds", "0",
                  "--methods", "bc,nbcu,iswbc", "--data-root", ""])
@@ -228,18 +228,22 @@ def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path) -> None:
     assert "Mean ISW-BC weight per source domain" in md
     assert (out / "weight_histograms.png").stat().st_size > 1000
     assert len(list((out / "feature_cache").glob("*.pt"))) == 1
-    again = _run(["recipes.vision.benchmark", "--quick", "--out", str(out), "--seeds", "0",
-                  "--methods", "bc,nbcu,iswbc"])
-    assert "accuracy" not in again.stdout.split("Table 4 grid")[0]  # every run was skipped
+    from recipes.vision.benchmark import main, parse_args
+
+    main(parse_args(["--quick", "--out", str(out), "--seeds", "0", "--methods", "bc,nbcu,iswbc"]))
+    assert "accuracy" not in capsys.readouterr().out.split("Table 4 grid")[0]  # every run was skipped
     assert len(list(csv.DictReader((out / "results.csv").open()))) == len(rows)
 
 
 def test_noisy_labels_on_an_image_folder_writes_weights_csv(tmp_path: Path) -> None:
     _write_tree(tmp_path / "imgs", ["a", "b", "c"], per_class=30)
     out = tmp_path / "noisy"
-    _run(["recipes.vision.noisy_labels", "--image-folder", str(tmp_path / "imgs"), "--no-pretrained",
+    from recipes.vision.noisy_labels import main, parse_args
+
+    # In-process (the benchmark test covers `python -m`): a second interpreter costs ~15 s of imports.
+    main(parse_args(["--image-folder", str(tmp_path / "imgs"), "--no-pretrained",
           "--image-size", "16", "--trusted-fraction", "0.2", "--noise-rate", "0.4", "--epochs", "3",
-          "--disc-epochs", "2", "--seeds", "0", "--out", str(out)])
+          "--disc-epochs", "2", "--seeds", "0", "--out", str(out)]))
     rows = list(csv.DictReader((out / "weights.csv").open()))
     assert len(rows) == 72 and list(rows[0]) == ["id", "label", "weight", "trusted", "true_label", "noisy"]
     assert sum(int(r["trusted"]) for r in rows) == 14
