@@ -24,11 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from recipes.vision.data import DOMAINNET_DOMAINS, PAPER_CLASSES, digits_domains, domainnet, is_domainnet, \
-    split_by_group
+from recipes.vision.data import DOMAINNET_DOMAINS, PAPER_CLASSES, digits_domains, domainnet, is_domainnet, split_by_group
 from recipes.vision.features import BackboneSpec, extract_features
-from recipes.vision.report import accuracy_table, append_row, mean_weight_table, paper_table, \
-    plot_weight_histograms, read_rows
+from recipes.vision.report import accuracy_table, append_row, mean_weight_table, paper_table, plot_weight_histograms, read_rows
 from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
 
 STANDIN_BANNER = ("*** STAND-IN: no DomainNet under --data-root, running on scikit-learn digits drawn in six styles "
@@ -164,7 +162,7 @@ def write_report(cfg: Config, name: str, targets: list[str], domains: list[str])
 
 def parse_args(argv: list[str] | None = None) -> Config:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data-root", type=Path, default=None, help="DomainNet root; absent or empty: the stand-in")
+    p.add_argument("--data-root", default=None, help="DomainNet root; absent or empty: the stand-in")
     p.add_argument("--out", type=Path, default=Path("runs/vision"))
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--methods", default="bc,nbcu,dwbc,iswbc")
@@ -176,11 +174,14 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--disc-epochs", type=int, default=None, help="discriminator epochs (DomainNet default 100)")
     p.add_argument("--clip-max", type=float, default=10.0)
     p.add_argument("--clip-min", type=float, default=None, help="0.9 reproduces the published clip slip")
+    p.add_argument("--match-steps", action="store_true",
+                   help="train BC for as many SGD steps as the union methods (not the paper's protocol)")
     p.add_argument("--cache-dir", type=Path, default=None)
     p.add_argument("--progress", action="store_true", help="Lightning progress bars")
-    p.add_argument("--quick", action="store_true", help="tiny: 2 trusted domains, 40 digits a domain, 2 epochs, 16px (a smoke test)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny: 2 trusted domains, 40 digits a domain, 2 epochs, 16px (a smoke test)")
     a = p.parse_args(argv)
-    data_root = a.data_root if a.data_root and str(a.data_root).strip() else None
+    data_root = Path(a.data_root) if a.data_root and a.data_root.strip() else None
     real = is_domainnet(data_root)
     backbone = BackboneSpec() if real else STANDIN_BACKBONE
     train = TrainConfig() if real else STANDIN_TRAIN
@@ -194,7 +195,8 @@ def parse_args(argv: list[str] | None = None) -> Config:
     backbone = replace(backbone, name=a.backbone or backbone.name, pretrained=backbone.pretrained and not a.no_pretrained,
                        image_size=a.image_size or backbone.image_size)
     train = replace(train, epochs=a.epochs or train.epochs, disc_epochs=a.disc_epochs or train.disc_epochs,
-                    clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress)
+                    clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress,
+                    match_steps=a.match_steps)
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         p.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")

@@ -103,11 +103,13 @@ def plot_weight_histograms(weights: dict[str, tuple[np.ndarray, np.ndarray]], pa
     cols = min(3, n)
     rows = -(-n // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    names = sorted({s for _, g in weights.values() for s in g.tolist()}, key=lambda s: (s != "trusted", s))
+    color = {s: plt.get_cmap("tab10")(i % 10) for i, s in enumerate(names)}  # one colour per source everywhere
     for ax, (panel, (w, g)) in zip(axes.flat, weights.items()):
         lw = np.log10(np.clip(w, 1e-4, None))
         bins = np.linspace(lw.min(), max(lw.max(), lw.min() + 1e-3), 30)
         for s in sorted(set(g.tolist()), key=lambda s: (s != "trusted", s)):
-            ax.hist(lw[g == s], bins=bins, histtype="step", lw=1.5, label=s, density=True)
+            ax.hist(lw[g == s], bins=bins, histtype="step", lw=1.5, label=s, density=True, color=color[s])
         ax.set_title(f"trusted: {panel}")
         ax.set_xlabel("log10 weight (floored at 1e-4)")
         ax.legend(fontsize=7)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import lightning.pytorch as pl
 import torch
@@ -73,6 +73,9 @@ class TrainConfig:
         dwbc_eta: DWBC's eta, the positive-unlabelled class prior (0.5).
         dwbc_update_every: DWBC discriminator update period in steps. Xu et al. update every
             100 steps over 5e5; a classifier here takes ~1e3 steps in all, so every step.
+        match_steps: train BC for as many SGD steps as NBCU / ISW-BC take (its epochs scaled
+            by union batches / trusted batches). The paper counts epochs, so BC on a small
+            trusted set takes several times fewer steps; this isolates that effect.
         accelerator: Lightning accelerator (``"auto"``: a GPU when there is one).
         progress: Lightning's progress bar.
     """
@@ -92,6 +95,7 @@ class TrainConfig:
     dwbc_alpha: float = 7.5
     dwbc_eta: float = 0.5
     dwbc_update_every: int = 1
+    match_steps: bool = False
     accelerator: str = "auto"
     progress: bool = False
 
@@ -194,6 +198,10 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
         mu, sd = allx.mean(0), allx.std(0).clamp_min(1e-6)
         expert, supplementary, test = ({"features": (d["features"] - mu) / sd, "label": d["label"]}
                                        for d in (expert, supplementary, test))
+    if cfg.match_steps and method == "bc":
+        n_union = len(expert["label"]) + len(supplementary["label"])
+        scale = math.ceil(n_union / cfg.batch_size) / math.ceil(len(expert["label"]) / cfg.batch_size)
+        cfg = replace(cfg, epochs=max(1, round(cfg.epochs * scale)))
     pl.seed_everything(seed, verbose=False)
     data = TensorDictDataset(expert) if method == "bc" else make_union(expert, supplementary,
                                                                          is_corrupted=is_corrupted)
