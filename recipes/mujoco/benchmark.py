@@ -203,16 +203,21 @@ def main(argv: list[str] | None = None) -> None:
         for env in args.envs.split(","):  # once, before the workers race for it
             ensure_minari(env, expert_dir=args.expert_dir)
         failed = 0
+
+        def show(c: Config, ok: bool, msg: str) -> None:
+            nonlocal failed
+            failed += not ok
+            print(msg if ok else f"{c.env} {c.setting} {c.method} s{c.seed}: FAILED {msg}", flush=True)
+
         if args.jobs == 1:  # sequential: no worker processes to start (each costs an import of torch)
-            results = [(c, _call(_worker, asdict(c), str(run_path(args.out, c)))) for c in todo]
+            for c in todo:
+                show(c, *_call(_worker, asdict(c), str(run_path(args.out, c))))
         else:
             ctx = mp.get_context("spawn")
             with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
                 jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)))) for c in todo]
-                results = [(c, _call(j.get)) for c, j in zip(todo, jobs)]
-        for c, (ok, msg) in results:
-            failed += not ok
-            print(msg if ok else f"{c.env} {c.setting} {c.method} s{c.seed}: FAILED {msg}", flush=True)
+                for c, j in zip(todo, jobs):
+                    show(c, *_call(j.get))
     print(report(args.out))
     if todo and failed:
         sys.exit(1)

@@ -100,9 +100,18 @@ class PolicyModule(L.LightningModule):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         loss = weighted_mean(-self.log_prob(batch), batch)
-        # Epoch-level logging only: a per-step log is a measurable share of a ~2 ms step.
-        self.log("train/nll", loss, on_step=False, on_epoch=True, batch_size=len(batch["obs"]))
+        # Summed here and logged once per epoch: a `self.log` call every step costs a
+        # measurable share of a ~2 ms step (profiled: milliseconds per call on this CPU).
+        self._nll_sum = self._nll_sum + loss.detach()
+        self._nll_count += 1
         return loss
+
+    def on_train_epoch_start(self) -> None:
+        self._nll_sum, self._nll_count = torch.zeros((), device=self.device), 0
+
+    def on_train_epoch_end(self) -> None:
+        if self._nll_count:
+            self.log("train/nll", self._nll_sum / self._nll_count, batch_size=1)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)

@@ -117,6 +117,7 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=50)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--variants", default="", help="comma-separated subset of the variants (default: all)")
     p.add_argument("--synthetic", action="store_true", help="random tensors of Hopper's shapes instead of data")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -128,6 +129,8 @@ def main() -> None:
         "lightning_iswbc_joint": lambda: lightning(expert, supp, args.steps, args.warmup, "joint"),
         "lightning_iswbc_pretrain": lambda: lightning(expert, supp, args.steps, args.warmup, "pretrain"),
     }
+    if args.variants:
+        variants = {k: variants[k] for k in args.variants.split(",")}
     rates: dict[str, list[float]] = {k: [] for k in variants}
     for r in range(args.rounds):
         for name, fn in variants.items():
