@@ -80,11 +80,14 @@ class DWBCCallback(WeightingCallback):
         alpha: float = 7.5,
         eta: float = 0.5,
         update_every: int = 100,
+        batch_size: int = 256,
         optimizer_kwargs: dict[str, Any] | None = None,
         seed: int = 0,
         name: str = "",
     ) -> None:
-        super().__init__(expert, union, seed=seed, name=name)
+        # batch_size is kept for a uniform signature; each step draws as many expert samples
+        # as the union batch has, as DWBC's two equal batches do.
+        super().__init__(expert, union, batch_size=batch_size, seed=seed, name=name)
         if not 0 < eta < 1:
             raise ValueError(f"`eta` should be in (0, 1), got {eta}")
         if update_every < 1:
