@@ -67,6 +67,9 @@ class TrainConfig:
         clip_min: weights ``<= clip_min`` become 0. The published code's clip line zeroed
             every weight below 0.9 by an operator-precedence slip; that is *not* the
             default here, set ``clip_min=0.9`` to study it.
+        gradient_penalty: ISW-BC discriminator's gradient penalty, ``"interpolates"``,
+            ``"points"`` or ``None`` (the paper's DomainNet protocol has none).
+        gp_coef: its coefficient.
         standardize: z-score the features with the union's mean and std before both
             networks (helps the random-init stand-in backbone; harmless on ResNet features).
         dwbc_alpha: DWBC's alpha (Xu et al.: 7.5).
@@ -91,6 +94,8 @@ class TrainConfig:
     embedding_dim: int = 512
     clip_max: float | None = 10.0
     clip_min: float | None = None
+    gradient_penalty: str | None = None
+    gp_coef: float = 1.0
     standardize: bool = True
     dwbc_alpha: float = 7.5
     dwbc_eta: float = 0.5
@@ -162,7 +167,8 @@ def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_class
             expert, union, input_key="features", target_key="label", target_embedding="random_projection",
             num_classes=num_classes, embedding_dim=cfg.embedding_dim, hidden_sizes=cfg.disc_hidden_sizes,
             schedule="pretrain", pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
-            clip_min=cfg.clip_min, optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
+            clip_min=cfg.clip_min, gradient_penalty=cfg.gradient_penalty, gp_coef=cfg.gp_coef,
+            optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
     if not has_dwbc():
         raise NotImplementedError(
             "method 'dwbc' needs lightning_iswbc.callbacks.DWBCCallback, which this version of the "
