@@ -77,8 +77,10 @@ networks a quarter of the paper's width (the 1024-wide discriminator is ~90% of 
 def load(cfg: Config) -> tuple[str, object, np.ndarray, list[str]]:
     """(dataset name, images, is_test, domains)."""
     if is_domainnet(cfg.data_root):
-        images = domainnet(cfg.data_root, classes=PAPER_CLASSES)
-        domains = list(DOMAINNET_DOMAINS)
+        domains = [d for d in DOMAINNET_DOMAINS if (Path(cfg.data_root) / d).is_dir()]
+        if len(domains) < len(DOMAINNET_DOMAINS):
+            print(f"DomainNet: only {domains} found under {cfg.data_root}; the grid has those columns", file=sys.stderr)
+        images = domainnet(cfg.data_root, domains=domains, classes=PAPER_CLASSES)
         name = "domainnet"
     else:
         if cfg.data_root is not None:

@@ -235,6 +235,22 @@ def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path, capsys: pytes
     assert len(list(csv.DictReader((out / "results.csv").open()))) == len(rows)
 
 
+def test_benchmark_reads_a_domainnet_tree(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from recipes.vision.benchmark import main, parse_args
+
+    for d in ("clipart", "real"):
+        _write_tree(tmp_path / "dn" / d, list(PAPER_CLASSES), per_class=3, prefix=d)
+    out = tmp_path / "out"
+    main(parse_args(["--data-root", str(tmp_path / "dn"), "--quick", "--no-pretrained", "--seeds", "0",
+                     "--methods", "nbcu,iswbc", "--out", str(out)]))
+    assert "STAND-IN" not in capsys.readouterr().out
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert {(r["dataset"], r["trusted"]) for r in rows} == {("domainnet", "clipart"), ("domainnet", "real")}
+    assert {(r["n_trusted"], r["n_supplementary"], r["n_test"]) for r in rows} == {("24", "24", "6")}
+    md = (out / "results.md").read_text()
+    assert "NOT DomainNet" not in md and "| clipart | real | Avg |" in md
+
+
 def test_noisy_labels_on_an_image_folder_writes_weights_csv(tmp_path: Path) -> None:
     _write_tree(tmp_path / "imgs", ["a", "b", "c"], per_class=30)
     out = tmp_path / "noisy"
