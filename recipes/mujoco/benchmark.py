@@ -30,20 +30,41 @@ import numpy as np
 
 from recipes.mujoco.train import METHODS, Config
 
-COLUMNS = ["env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s",
-           "train_steps_per_s", "n_expert", "n_supplementary", "weights_ess", "weights_mean_clean",
-           "weights_mean_corrupted", "weights_auc_clean_vs_corrupted"]
+COLUMNS = [
+    "env",
+    "setting",
+    "method",
+    "seed",
+    "steps",
+    "return",
+    "normalized_score",
+    "wall_s",
+    "train_steps_per_s",
+    "n_expert",
+    "n_supplementary",
+    "weights_ess",
+    "weights_mean_clean",
+    "weights_mean_corrupted",
+    "weights_auc_clean_vs_corrupted",
+]
 
 #: The paper's raw returns (Table 2: noisy expert; Table 5: expert & random; BC is the
 #: same run in both) and its random/expert anchors, to print beside ours.
-PAPER_ANCHORS = {"Ant-v5": (-326, 5229), "HalfCheetah-v5": (-280, 11115), "Hopper-v5": (-20, 3589),
-                 "Walker2d-v5": (2, 5082)}
+PAPER_ANCHORS = {"Ant-v5": (-326, 5229), "HalfCheetah-v5": (-280, 11115), "Hopper-v5": (-20, 3589), "Walker2d-v5": (2, 5082)}
 _BC = {"Ant-v5": 1759, "HalfCheetah-v5": 931, "Hopper-v5": 2468, "Walker2d-v5": 1738}
 PAPER = {
-    "noisy_expert": {"nbcu": (3259, 5561, 558, 518), "demodice": (2523, 6020, 1990, 1685),
-                     "dwbc": (3270, 5688, 3317, 1985), "iswbc": (3075, 9284, 2624, 2859)},
-    "expert_random": {"nbcu": (4316, -14, 3401, 1189), "demodice": (4097, 7401, 3556, 4451),
-                      "dwbc": (3447, 5307, 3286, 1451), "iswbc": (4467, 8697, 3584, 4528)},
+    "noisy_expert": {
+        "nbcu": (3259, 5561, 558, 518),
+        "demodice": (2523, 6020, 1990, 1685),
+        "dwbc": (3270, 5688, 3317, 1985),
+        "iswbc": (3075, 9284, 2624, 2859),
+    },
+    "expert_random": {
+        "nbcu": (4316, -14, 3401, 1189),
+        "demodice": (4097, 7401, 3556, 4451),
+        "dwbc": (3447, 5307, 3286, 1451),
+        "iswbc": (4467, 8697, 3584, 4528),
+    },
 }
 
 
@@ -71,8 +92,10 @@ def _worker(cfg_dict: dict[str, Any], path: str) -> str:
     tmp = Path(path + ".tmp")
     tmp.write_text(json.dumps(res))
     tmp.replace(path)  # atomic: a half-written run never counts as done
-    return f"{cfg_dict['env']} {cfg_dict['setting']} {cfg_dict['method']} s{cfg_dict['seed']}: " \
-           f"return {res['return']:.0f} ({100 * res['normalized_score']:.0f}%), {res['train_steps_per_s']:.0f} steps/s"
+    return (
+        f"{cfg_dict['env']} {cfg_dict['setting']} {cfg_dict['method']} s{cfg_dict['seed']}: "
+        f"return {res['return']:.0f} ({100 * res['normalized_score']:.0f}%), {res['train_steps_per_s']:.0f} steps/s"
+    )
 
 
 def _call(fn, *args) -> tuple[bool, str]:
@@ -100,15 +123,19 @@ def table(results: list[dict[str, Any]]) -> str:
     cells: dict[tuple, list[dict]] = defaultdict(list)
     for r in results:
         cells[(r["env"], r["setting"], r["steps"], r["method"])].append(r)
-    lines = ["| env | setting | steps | method | seeds | return | normalised (%) | paper: return (norm.) | steps/s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| env | setting | steps | method | seeds | return | normalised (%) | paper: return (norm.) | steps/s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     order = {m: i for i, m in enumerate(METHODS)}
     for (env, setting, steps, method), rs in sorted(cells.items(), key=lambda kv: (*kv[0][:3], order[kv[0][3]])):
         ret = np.array([r["return"] for r in rs])
         ns = 100 * np.array([r["normalized_score"] for r in rs])
         sps = np.mean([r["train_steps_per_s"] for r in rs])
-        lines.append(f"| {env} | {setting} | {steps} | {method} | {len(rs)} | {ret.mean():.0f} ± {ret.std():.0f} | "
-                     f"{ns.mean():.1f} ± {ns.std():.1f} | {paper_cell(env, setting, method)} | {sps:.0f} |")
+        lines.append(
+            f"| {env} | {setting} | {steps} | {method} | {len(rs)} | {ret.mean():.0f} ± {ret.std():.0f} | "
+            f"{ns.mean():.1f} ± {ns.std():.1f} | {paper_cell(env, setting, method)} | {sps:.0f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -185,8 +212,15 @@ def main(argv: list[str] | None = None) -> None:
     (args.out / "runs").mkdir(parents=True, exist_ok=True)
     # Datasets live with the results unless the user points Minari elsewhere.
     os.environ.setdefault("MINARI_DATASETS_PATH", str((args.out / "minari").absolute()))
-    base = Config(steps=args.steps, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                  final_evals=args.final_evals, subsample=args.subsample, lr=args.lr, expert_dir=args.expert_dir)
+    base = Config(
+        steps=args.steps,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        final_evals=args.final_evals,
+        subsample=args.subsample,
+        lr=args.lr,
+        expert_dir=args.expert_dir,
+    )
     todo = []
     for env in args.envs.split(","):
         for setting in args.settings.split(","):

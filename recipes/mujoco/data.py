@@ -100,9 +100,15 @@ def load_minari(dataset_id: str) -> list[Trajectory]:
     out = []
     for ep in ds.iterate_episodes():
         o = np.asarray(ep.observations, dtype=np.float32)
-        out.append({"obs": o[:-1], "next_obs": o[1:], "action": np.asarray(ep.actions, dtype=np.float32),
-                    "reward": np.asarray(ep.rewards, dtype=np.float32),
-                    "terminal": np.asarray(ep.terminations, dtype=np.bool_)})
+        out.append(
+            {
+                "obs": o[:-1],
+                "next_obs": o[1:],
+                "action": np.asarray(ep.actions, dtype=np.float32),
+                "reward": np.asarray(ep.rewards, dtype=np.float32),
+                "terminal": np.asarray(ep.terminations, dtype=np.bool_),
+            }
+        )
     return out
 
 
@@ -112,8 +118,9 @@ def minari_ids(env_id: str, namespace: str = "iswbc") -> tuple[str, str]:
     return f"{namespace}/{name}/expert-v0", f"{namespace}/{name}/random-v0"
 
 
-def ensure_minari(env_id: str, n_expert: int = 16, n_random: int = 10, seed: int = 0,
-                  expert_dir: str | Path | None = None) -> tuple[str, str]:
+def ensure_minari(
+    env_id: str, n_expert: int = 16, n_random: int = 10, seed: int = 0, expert_dir: str | Path | None = None
+) -> tuple[str, str]:
     """Generate (once) the expert-source and random-source datasets of ``env_id``.
 
     Uses a file lock so that parallel benchmark processes create each dataset once.
@@ -132,11 +139,21 @@ def ensure_minari(env_id: str, n_expert: int = 16, n_random: int = 10, seed: int
         local = set(minari.list_local_datasets())
         if eid not in local:
             expert = load_expert(env_id, expert_dir or EXPERT_DIR)
-            to_minari(eid, collect(env_id, expert.act, n_expert, seed=seed), env_id, algorithm_name="ARS (linear)",
-                      ref_min_score=expert.random_return, ref_max_score=expert.mean_return)
+            to_minari(
+                eid,
+                collect(env_id, expert.act, n_expert, seed=seed),
+                env_id,
+                algorithm_name="ARS (linear)",
+                ref_min_score=expert.random_return,
+                ref_max_score=expert.mean_return,
+            )
         if rid not in local:
-            to_minari(rid, collect(env_id, random_policy(env_id, seed), n_random, seed=seed + 500), env_id,
-                      algorithm_name="uniform random")
+            to_minari(
+                rid,
+                collect(env_id, random_policy(env_id, seed), n_random, seed=seed + 500),
+                env_id,
+                algorithm_name="uniform random",
+            )
     return eid, rid
 
 
@@ -149,8 +166,13 @@ def to_hdf5(path: str | Path, trajs: list[Trajectory]) -> None:
     cat = {k: np.concatenate([t[k] for t in trajs]) for k in KEYS}
     timeouts = np.concatenate([np.r_[np.zeros(len(t["reward"]) - 1, bool), not t["terminal"][-1]] for t in trajs])
     with h5py.File(path, "w") as f:
-        for name, key in (("observations", "obs"), ("next_observations", "next_obs"), ("actions", "action"),
-                          ("rewards", "reward"), ("terminals", "terminal")):
+        for name, key in (
+            ("observations", "obs"),
+            ("next_observations", "next_obs"),
+            ("actions", "action"),
+            ("rewards", "reward"),
+            ("terminals", "terminal"),
+        ):
             f.create_dataset(name, data=cat[key])
         f.create_dataset("timeouts", data=timeouts)
 
@@ -216,9 +238,16 @@ class OfflineData:
         return {k: torch.cat([v, self.supplementary[k][clean]]) for k, v in self.expert.items()}
 
 
-def make_setting(setting: str, expert_trajs: list[Trajectory], random_trajs: list[Trajectory],
-                 subsample: int = 20, n_clean: int = 10, n_noisy: int = 5, n_random: int = 10,
-                 seed: int = 0) -> OfflineData:
+def make_setting(
+    setting: str,
+    expert_trajs: list[Trajectory],
+    random_trajs: list[Trajectory],
+    subsample: int = 20,
+    n_clean: int = 10,
+    n_noisy: int = 5,
+    n_random: int = 10,
+    seed: int = 0,
+) -> OfflineData:
     """Build one of :data:`SETTINGS` from an expert source and a random source.
 
     Trajectory 0 of the expert source is the expert data (every ``subsample``-th step,

@@ -123,8 +123,17 @@ def train(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> LinearE
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
         n_delta, n_top, lr, std, offset = ARS_HPARAMS[env_id]
-        model = ARS("LinearPolicy", venv, n_delta=n_delta, n_top=n_top, learning_rate=lr, delta_std=std,
-                    alive_bonus_offset=offset, seed=seed, verbose=0)
+        model = ARS(
+            "LinearPolicy",
+            venv,
+            n_delta=n_delta,
+            n_top=n_top,
+            learning_rate=lr,
+            delta_std=std,
+            alive_bonus_offset=offset,
+            seed=seed,
+            verbose=0,
+        )
     t0 = time.time()
     while model.num_timesteps < steps:
         model.learn(total_timesteps=chunk, reset_num_timesteps=False)
@@ -140,9 +149,13 @@ def train(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> LinearE
 def export(model, venv) -> LinearExpert:
     """The sb3 model's linear map and VecNormalize statistics as a :class:`LinearExpert`."""
     (layer,) = [m for m in model.policy.action_net.modules() if hasattr(m, "weight")]
-    return LinearExpert(weight=layer.weight.detach().cpu().numpy().astype(np.float64),
-                        obs_mean=venv.obs_rms.mean.copy(), obs_var=venv.obs_rms.var.copy(),
-                        clip_obs=float(venv.clip_obs), epsilon=float(venv.epsilon))
+    return LinearExpert(
+        weight=layer.weight.detach().cpu().numpy().astype(np.float64),
+        obs_mean=venv.obs_rms.mean.copy(),
+        obs_var=venv.obs_rms.var.copy(),
+        clip_obs=float(venv.clip_obs),
+        epsilon=float(venv.epsilon),
+    )
 
 
 def main() -> None:
@@ -165,8 +178,10 @@ def main() -> None:
     expert.random_return = float(random_returns(args.env, args.episodes, seed=1_000).mean())
     args.out.mkdir(parents=True, exist_ok=True)
     expert.save(args.out / f"{args.env}.npz")
-    print(f"{args.env}: expert {expert.mean_return:.1f} ± {expert.std_return:.1f} over {args.episodes} episodes, "
-          f"random {expert.random_return:.1f}")
+    print(
+        f"{args.env}: expert {expert.mean_return:.1f} ± {expert.std_return:.1f} over {args.episodes} episodes, "
+        f"random {expert.random_return:.1f}"
+    )
 
 
 if __name__ == "__main__":

@@ -83,16 +83,23 @@ class PolicyModule(L.LightningModule):
         hidden: hidden layer widths.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, obs_mean: np.ndarray | None = None,
-                 obs_std: np.ndarray | None = None, lr: float = 3e-4, weight_decay: float = 0.0,
-                 hidden: Sequence[int] = (256, 256)) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        obs_mean: np.ndarray | None = None,
+        obs_std: np.ndarray | None = None,
+        lr: float = 3e-4,
+        weight_decay: float = 0.0,
+        hidden: Sequence[int] = (256, 256),
+    ) -> None:
         super().__init__()
         self.policy = TanhGaussian(obs_dim, act_dim, hidden)
         self.lr, self.weight_decay = lr, weight_decay
-        self.register_buffer("obs_mean", torch.as_tensor(np.zeros(obs_dim) if obs_mean is None else obs_mean,
-                                                         dtype=torch.float32))
-        self.register_buffer("obs_std", torch.as_tensor(np.ones(obs_dim) if obs_std is None else obs_std,
-                                                        dtype=torch.float32))
+        self.register_buffer(
+            "obs_mean", torch.as_tensor(np.zeros(obs_dim) if obs_mean is None else obs_mean, dtype=torch.float32)
+        )
+        self.register_buffer("obs_std", torch.as_tensor(np.ones(obs_dim) if obs_std is None else obs_std, dtype=torch.float32))
 
     def log_prob(self, batch: Mapping[str, Any]) -> Tensor:
         """Per-sample log-likelihood of the batch's actions (DWBC reads it)."""

@@ -87,12 +87,27 @@ def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str |
     module = PolicyModule(expert["obs"].shape[1], expert["action"].shape[1])
     callbacks: list[L.Callback] = [_Clock(warmup)]
     if schedule is not None:
-        callbacks.append(DiscriminatorCallback(expert, union, schedule=schedule, gradient_penalty="interpolates",
-                                               pretrain_steps=50 if schedule == "pretrain" else 0))
+        callbacks.append(
+            DiscriminatorCallback(
+                expert,
+                union,
+                schedule=schedule,
+                gradient_penalty="interpolates",
+                pretrain_steps=50 if schedule == "pretrain" else 0,
+            )
+        )
     sampler = RandomSampler(union, replacement=True, num_samples=(steps + warmup) * BATCH)
     loader = DataLoader(union, batch_size=BATCH, sampler=sampler, collate_fn=batch_collate)
-    trainer = L.Trainer(max_steps=steps + warmup, callbacks=callbacks, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu", devices=1)
+    trainer = L.Trainer(
+        max_steps=steps + warmup,
+        callbacks=callbacks,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        accelerator="cpu",
+        devices=1,
+    )
     trainer.fit(module, loader)
     clock = callbacks[0]
     return (steps - 1) / (clock.t1 - clock.t0)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -111,9 +111,18 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
     else:
         train_set = make_union(data.expert, data.supplementary, is_corrupted=data.is_corrupted)
         if cfg.method == "iswbc":
-            callbacks.append(DiscriminatorCallback(
-                data.expert, train_set, schedule="joint", gradient_penalty="interpolates",
-                gp_coef=cfg.gp_coef, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
+            callbacks.append(
+                DiscriminatorCallback(
+                    data.expert,
+                    train_set,
+                    schedule="joint",
+                    gradient_penalty="interpolates",
+                    gp_coef=cfg.gp_coef,
+                    batch_size=cfg.batch_size,
+                    seed=cfg.seed,
+                    **cfg.extra,
+                )
+            )
         elif cfg.method in ("demodice", "dwbc"):
             name = {"demodice": "DemoDICECallback", "dwbc": "DWBCCallback"}[cfg.method]
             cls = getattr(iswbc_callbacks, name, None)
@@ -135,9 +144,17 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
     data = load_data(cfg)
     module, loader, callbacks = build(cfg, data)
     evaluator = EvalCallback(cfg.env, cfg.eval_every, cfg.eval_episodes)
-    trainer = L.Trainer(max_steps=cfg.steps, callbacks=[*callbacks, evaluator], logger=False,
-                        enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
-                        accelerator="cpu", devices=1, num_sanity_val_steps=0)
+    trainer = L.Trainer(
+        max_steps=cfg.steps,
+        callbacks=[*callbacks, evaluator],
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=progress,
+        enable_model_summary=False,
+        accelerator="cpu",
+        devices=1,
+        num_sanity_val_steps=0,
+    )
     t0 = time.perf_counter()
     trainer.fit(module, loader)
     wall = time.perf_counter() - t0
@@ -146,10 +163,17 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
     final = float(np.mean([r for _, r, _ in evaluator.history[-cfg.final_evals :]]))
     norm = (final - expert.random_return) / (expert.mean_return - expert.random_return)
     out: dict[str, Any] = {
-        "env": cfg.env, "setting": cfg.setting, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
-        "return": final, "normalized_score": norm, "wall_s": wall,
+        "env": cfg.env,
+        "setting": cfg.setting,
+        "method": cfg.method,
+        "seed": cfg.seed,
+        "steps": cfg.steps,
+        "return": final,
+        "normalized_score": norm,
+        "wall_s": wall,
         "train_steps_per_s": cfg.steps / max(wall - eval_time, 1e-9),
-        "n_expert": len(data.expert["obs"]), "n_supplementary": len(data.supplementary["obs"]),
+        "n_expert": len(data.expert["obs"]),
+        "n_supplementary": len(data.supplementary["obs"]),
         "curve": [(s, r) for s, r, _ in evaluator.history],
     }
     weighting = [c for c in callbacks if hasattr(c, "weights")]
@@ -157,9 +181,11 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
         cb = weighting[0]
         w = cb.weights
         u = loader.dataset
-        out["weights"] = {"expert": w[u.is_expert].tolist(),
-                          "clean": w[~u.is_expert & ~u.is_corrupted].tolist(),
-                          "corrupted": w[u.is_corrupted].tolist()}
+        out["weights"] = {
+            "expert": w[u.is_expert].tolist(),
+            "clean": w[~u.is_expert & ~u.is_corrupted].tolist(),
+            "corrupted": w[u.is_corrupted].tolist(),
+        }
         out.update({k.replace("/", "_"): v for k, v in cb.weight_metrics().items()})
     return out
 

@@ -35,8 +35,14 @@ ENV = "Hopper-v5"
 
 def tiny_expert(path: Path) -> LinearExpert:
     """A fixed random linear policy standing in for a trained expert (episodes end fast)."""
-    e = LinearExpert(weight=np.random.default_rng(0).normal(0, 0.3, (3, 11)), obs_mean=np.zeros(11),
-                     obs_var=np.ones(11), mean_return=1000.0, std_return=0.0, random_return=-20.0)
+    e = LinearExpert(
+        weight=np.random.default_rng(0).normal(0, 0.3, (3, 11)),
+        obs_mean=np.zeros(11),
+        obs_var=np.ones(11),
+        mean_return=1000.0,
+        std_return=0.0,
+        random_return=-20.0,
+    )
     path.mkdir(parents=True, exist_ok=True)
     e.save(path / f"{ENV}.npz")
     return e
@@ -108,8 +114,9 @@ def test_settings_counts_flags_and_errors(trajs):
     assert len(d.is_corrupted) == sum(lens) and int(d.is_corrupted.sum()) == sum(lens[10:])
     clean_actions = torch.as_tensor(np.concatenate([t["action"] for t in expert[1:11]]))
     torch.testing.assert_close(d.supplementary["action"][~d.is_corrupted], clean_actions)
-    assert not torch.allclose(d.supplementary["action"][d.is_corrupted],
-                              torch.as_tensor(np.concatenate([t["action"] for t in expert[11:16]])))
+    assert not torch.allclose(
+        d.supplementary["action"][d.is_corrupted], torch.as_tensor(np.concatenate([t["action"] for t in expert[11:16]]))
+    )
     # States are normalised with the supplementary statistics.
     torch.testing.assert_close(d.supplementary["obs"].mean(0), torch.zeros(11), atol=1e-4, rtol=0)
     assert len(d.oracle_expert()["obs"]) == len(d.expert["obs"]) + int((~d.is_corrupted).sum())
@@ -147,8 +154,15 @@ def test_each_method_trains(trajs, method):
         return
     module, loader, callbacks = build(cfg, d)
     before = [p.detach().clone() for p in module.parameters()]
-    L.Trainer(max_steps=4, callbacks=callbacks, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-              enable_model_summary=False, accelerator="cpu").fit(module, loader)
+    L.Trainer(
+        max_steps=4,
+        callbacks=callbacks,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        accelerator="cpu",
+    ).fit(module, loader)
     assert any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))
     if method == "iswbc":
         w = callbacks[0].weights
@@ -162,16 +176,36 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
     pytest.importorskip("minari")
     pytest.importorskip("matplotlib")
     tiny_expert(tmp_path / "experts")
-    cmd = [sys.executable, "-m", "recipes.mujoco.benchmark", "--methods", "bc,iswbc", "--seeds", "0",
-           "--steps", "60", "--eval-every", "30", "--eval-episodes", "2", "--final-evals", "2",
-           "--subsample", "2", "--expert-dir", str(tmp_path / "experts"), "--out", str(tmp_path / "out")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "recipes.mujoco.benchmark",
+        "--methods",
+        "bc,iswbc",
+        "--seeds",
+        "0",
+        "--steps",
+        "60",
+        "--eval-every",
+        "30",
+        "--eval-episodes",
+        "2",
+        "--final-evals",
+        "2",
+        "--subsample",
+        "2",
+        "--expert-dir",
+        str(tmp_path / "experts"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
     env = {"MINARI_DATASETS_PATH": str(tmp_path / "minari"), "PATH": "", "OMP_NUM_THREADS": "1"}
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
-    rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv")))
+    with open(tmp_path / "out" / "results.csv") as f:
+        rows = list(csv.DictReader(f))
     assert sorted(r["method"] for r in rows) == ["bc", "iswbc"]
-    for col in ("env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s",
-                "train_steps_per_s"):
+    for col in ("env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s", "train_steps_per_s"):
         assert all(r[col] != "" for r in rows), col
     assert rows[0]["steps"] == "60"
     for f in ("results.md", "curves.png", "weights.png"):
