@@ -75,15 +75,11 @@ def summarise(rows: list[dict], data_dir: str) -> str:
     ]
     for name, idx in (("Random", 0), ("Expert", 1)):
         vals = [refs[g][idx] for g in games]
-        lines.append(
-            f"| | {name} | " + " | ".join("—" if v is None else f"{v:.0f}" for v in vals) + f" | {100 * idx}% |"
-        )
+        lines.append(f"| | {name} | " + " | ".join("—" if v is None else f"{v:.0f}" for v in vals) + f" | {100 * idx}% |")
     for setting, method in groups:
         cells, norms = [], []
         for g in games:
-            s = np.array(
-                [float(r["score"]) for r in rows if (r["game"], r["setting"], r["method"]) == (g, setting, method)]
-            )
+            s = np.array([float(r["score"]) for r in rows if (r["game"], r["setting"], r["method"]) == (g, setting, method)])
             if len(s) == 0:
                 cells.append("—")
                 continue
@@ -124,9 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", default="0")
     p.add_argument("--data", default="runs/atari_data", help="one replay directory per game")
     p.add_argument("--out", default="runs/atari_bench")
-    p.add_argument(
-        "--paper", action="store_true", help="paper scale: batch 256, 200k steps, 100k transitions, 10 episodes"
-    )
+    p.add_argument("--paper", action="store_true", help="paper scale: batch 256, 200k steps, 100k transitions, 10 episodes")
     p.add_argument("--steps", type=int, help="gradient steps per run (overrides the scale)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--first", type=int, help="transitions kept per checkpoint")

@@ -24,9 +24,7 @@ def make_env(game: str, *, seed: int = 0, stack: bool = True, sticky: float = 0.
 
     gym.register_envs(ale_py)
     env = gym.make(f"ALE/{game}-v5", frameskip=1, repeat_action_probability=sticky, full_action_space=False)
-    env = AtariPreprocessing(
-        env, noop_max=0, frame_skip=4, screen_size=84, grayscale_obs=True, terminal_on_life_loss=False
-    )
+    env = AtariPreprocessing(env, noop_max=0, frame_skip=4, screen_size=84, grayscale_obs=True, terminal_on_life_loss=False)
     if stack:
         env = FrameStackObservation(env, 4, padding_type="zero")
     env.reset(seed=seed)

@@ -259,9 +259,7 @@ class SplitBatchSampler(Sampler[list[int]]):
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
         for _ in range(self.num_batches):
-            parts = [
-                a + torch.randint(b - a, (c,), generator=g) for (a, b), c in zip(self.ranges, self.counts, strict=True)
-            ]
+            parts = [a + torch.randint(b - a, (c,), generator=g) for (a, b), c in zip(self.ranges, self.counts, strict=True)]
             yield torch.cat(parts).tolist()
 
 
@@ -299,9 +297,7 @@ def load_setting(
     if setting not in ("full_replay", "noisy_expert"):
         raise ValueError(f"`setting` should be 'full_replay' or 'noisy_expert', got {setting!r}")
     if setting == "noisy_expert" and noisy_ckpt not in supplementary_ckpts:
-        raise ValueError(
-            f"`noisy_ckpt` {noisy_ckpt} should be one of the supplementary checkpoints {list(supplementary_ckpts)}"
-        )
+        raise ValueError(f"`noisy_ckpt` {noisy_ckpt} should be one of the supplementary checkpoints {list(supplementary_ckpts)}")
     expert = read_checkpoint(directory, expert_ckpt, first)
     supp = [read_checkpoint(directory, c, first) for c in supplementary_ckpts]
     if num_actions is None:

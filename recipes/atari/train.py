@@ -150,9 +150,7 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
         )  # fmt: skip
     if cfg.method == "iswbc_cnn":
         torch.manual_seed(cfg.seed + 1)
-        disc = Discriminator(
-            512, RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden, encoder=NatureCNN()
-        )
+        disc = Discriminator(512, RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden, encoder=NatureCNN())
         return DiscriminatorCallback(
             data.expert, data.union, **common, discriminator=disc, schedule="joint",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
@@ -165,7 +163,9 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
                 f"method {cfg.method!r} needs lightning_iswbc.callbacks.{name}, which this version of the "
                 "package does not have yet"
             )
-        return cls(data.expert, data.union, **common, **cfg.extra)
+        # The package's baseline callbacks have no shared-backbone or encoder option yet: their
+        # networks read the flattened frames (see README, "Not run here").
+        return cls(data.expert, data.union, **common, target_embedding="onehot", num_classes=data.num_actions, **cfg.extra)
     return None
 
 
@@ -206,9 +206,7 @@ def run(cfg: Config) -> dict:
     t0 = time.perf_counter()
     trainer.fit(policy, train_loader(cfg, data))
     train_s = time.perf_counter() - t0
-    scores = evaluate(
-        policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed
-    )
+    scores = evaluate(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed)
     row = {
         "game": cfg.game, "setting": cfg.setting, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
         "batch_size": cfg.batch_size, "score": float(np.mean(scores)), "episodes": len(scores),

@@ -66,9 +66,7 @@ def test_read_first_k_and_errors(replay_dir, tmp_path):
     with pytest.raises(FileNotFoundError, match=r"observation_ckpt\.3\.gz"):
         read_checkpoint(str(replay_dir), 3)
     with pytest.raises(ValueError, match="single frames"):
-        write_checkpoint(
-            str(tmp_path / "x"), 0, np.zeros((2, 84, 84, 4), np.uint8), np.zeros(2), np.zeros(2), np.zeros(2)
-        )
+        write_checkpoint(str(tmp_path / "x"), 0, np.zeros((2, 84, 84, 4), np.uint8), np.zeros(2), np.zeros(2), np.zeros(2))
     # A pickled object array is refused: replay files are data, never code.
     bad = tmp_path / "bad"
     _write(bad, 1, 5)
@@ -178,9 +176,12 @@ def test_unknown_method_and_missing_baseline(replay_dir):
     import lightning_iswbc.callbacks as cbs
 
     data = load_setting(str(replay_dir), first=20, num_actions=9)
-    if not hasattr(cbs, "DWBCCallback"):
-        with pytest.raises(ValueError, match="DWBCCallback"):
-            weighting_callback(Config(method="dwbc"), data)
+    for method, name in (("dwbc", "DWBCCallback"), ("demodice", "DemoDICECallback")):
+        if not hasattr(cbs, name):
+            with pytest.raises(ValueError, match=name):
+                weighting_callback(Config(method=method), data)
+        else:
+            assert isinstance(weighting_callback(Config(method=method), data), getattr(cbs, name))
 
 
 def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
@@ -191,7 +192,7 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
         _write(game, c, 30, terminal_at=(12,))
     (game / "scores.json").write_text(json.dumps({"random": {"mean": 100.0}, "ckpt49": {"mean": 1100.0}}))
     out = tmp_path / "out"
-    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc", "--seeds", "0",
+    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc,dwbc", "--seeds", "0",
             "--steps", "2", "--batch-size", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
             "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
     proc = subprocess.run([sys.executable, "-m", "recipes.atari.benchmark", *args], cwd=ROOT, capture_output=True,
@@ -201,7 +202,8 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
 
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [(r["method"], r["setting"]) for r in rows] == [("bc", "noisy_expert"), ("iswbc", "noisy_expert")]
+    assert [r["method"] for r in rows] == ["bc", "iswbc", "dwbc"]
+    assert {r["setting"] for r in rows} == {"noisy_expert"}
     assert float(rows[1]["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in rows[1]
     table = (out / "results.md").read_text()
     assert "| noisy_expert | iswbc |" in table and "| | Expert | 1100 |" in table
