@@ -202,6 +202,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--final-evals", type=int, default=3)
     p.add_argument("--subsample", type=int, default=20)
     p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--gp-coef", type=float, default=1.0, help="ISW-BC gradient penalty (code: 1, paper: 8)")
     p.add_argument("--expert-dir", default=Config.expert_dir)
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each (1: in this process)")
     p.add_argument("--out", type=Path, required=True)
@@ -219,6 +220,7 @@ def main(argv: list[str] | None = None) -> None:
         final_evals=args.final_evals,
         subsample=args.subsample,
         lr=args.lr,
+        gp_coef=args.gp_coef,
         expert_dir=args.expert_dir,
     )
     todo = []
