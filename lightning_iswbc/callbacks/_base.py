@@ -21,6 +21,7 @@ from torchmetrics.functional.classification import binary_auroc
 from typing_extensions import override
 
 from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch
+from lightning_iswbc.discriminator import TargetEmbedding, make_target_embedding
 from lightning_iswbc.functional.weights import effective_sample_size
 from lightning_iswbc.sampler import ImportanceWeightedSampler
 
@@ -35,6 +36,8 @@ class WeightingCallback(Callback):
     Args:
         expert: trusted samples (a dict of tensors or a map-style dataset of dicts).
         union: the union dataset the learner trains on (from :func:`make_union`).
+        input_key: batch key of the input ``x`` (state, image, features).
+        target_key: batch key of the target ``y`` (action, label).
         batch_size: expert (and union) samples per weighting-network step.
         sampler: when given, weights are applied by resampling: the callback pushes the
             union weights to this sampler and every batch gets weight 1. Otherwise they
@@ -48,6 +51,8 @@ class WeightingCallback(Callback):
         expert: Dataset[Any] | Mapping[str, Tensor],
         union: UnionDataset,
         *,
+        input_key: str = "obs",
+        target_key: str = "action",
         batch_size: int = 256,
         sampler: ImportanceWeightedSampler | None = None,
         seed: int = 0,
@@ -67,6 +72,11 @@ class WeightingCallback(Callback):
                 f"the sampler has {len(sampler.weights)} weights but the union has {len(union)} samples; "
                 "build it as ImportanceWeightedSampler(torch.ones(len(union)), num_samples=...)"
             )
+        sample = self.expert[0]
+        for key in (input_key, target_key):
+            if key not in sample:
+                raise KeyError(f"expert samples have no key {key!r} (keys: {sorted(sample)}); set `input_key`/`target_key`")
+        self.input_key, self.target_key = input_key, target_key
         self.union = union
         self.batch_size = batch_size
         self.sampler = sampler
@@ -76,10 +86,30 @@ class WeightingCallback(Callback):
         self._device = torch.device("cpu")
         self._world_size = 1
         self._rank = 0
+        # The subclass's weighting network is built once the module is known; a checkpoint
+        # restored before then waits in _pending_state.
+        self._optimizer: torch.optim.Optimizer | None = None
+        self._pending_state: dict[str, Any] | None = None
 
     @property
     def state_key(self) -> str:
-        return self._generate_state_key(name=self.name)
+        return self._generate_state_key(input_key=self.input_key, target_key=self.target_key, name=self.name)
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if self._optimizer is None:  # the networks do not exist yet: apply once they do
+            self._pending_state = state_dict
+        else:
+            self._load(state_dict)
+
+    def _apply_pending_state(self) -> None:
+        """Call once the networks and their optimiser exist."""
+        if self._pending_state is not None:
+            self._load(self._pending_state)
+            self._pending_state = None
+
+    def _load(self, state: dict[str, Any]) -> None:
+        raise NotImplementedError
 
     @property
     def apply(self) -> ApplyMode:
@@ -138,6 +168,25 @@ class WeightingCallback(Callback):
                 f"callback), got [{int(index.min())}, {int(index.max())}]: is the loader reading another dataset?"
             )
         return index
+
+    def _make_target_embedding(
+        self, spec: str | TargetEmbedding, num_classes: int | None, embedding_dim: int | None
+    ) -> TargetEmbedding:
+        """The target embedding named by ``spec`` (a module is returned as is)."""
+        if not isinstance(spec, str):
+            return spec
+        if spec != "identity" and num_classes is None:
+            num_classes = self._infer_num_classes()
+        y = torch.as_tensor(self.expert[0][self.target_key])
+        dim = max(1, y.numel()) if spec == "identity" else embedding_dim
+        return make_target_embedding(spec, dim=dim, num_classes=num_classes, seed=self.seed)
+
+    def _infer_num_classes(self) -> int:
+        """1 + the largest target in the union (one tensor op for tensor unions)."""
+        tensors = getattr(self.union, "tensors", None)
+        if tensors is not None:
+            return int(tensors[self.target_key].max()) + 1
+        return max(int(torch.as_tensor(self.union[i][self.target_key]).max()) for i in range(len(self.union))) + 1
 
     def _step_generator(self, *tags: int) -> torch.Generator:
         """A generator that is a pure function of (seed, rank, tags): resume needs no RNG state."""

@@ -14,7 +14,7 @@ from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
-from lightning_iswbc.discriminator import Discriminator, TargetEmbedding, make_target_embedding
+from lightning_iswbc.discriminator import Discriminator, TargetEmbedding
 from lightning_iswbc.functional.losses import (
     discriminator_accuracy,
     discriminator_loss,
@@ -130,7 +130,8 @@ class DiscriminatorCallback(WeightingCallback):
         seed: int = 0,
         name: str = "",
     ) -> None:
-        super().__init__(expert, union, batch_size=batch_size, sampler=sampler, seed=seed, name=name)
+        super().__init__(expert, union, input_key=input_key, target_key=target_key, batch_size=batch_size,
+                         sampler=sampler, seed=seed, name=name)
         if schedule not in ("pretrain", "joint", "refresh"):
             raise ValueError(f"`schedule` should be 'pretrain', 'joint' or 'refresh', got {schedule!r}")
         if schedule in ("pretrain", "refresh") and pretrain_steps < 1:
@@ -144,11 +145,6 @@ class DiscriminatorCallback(WeightingCallback):
         if delta < 0:
             raise ValueError(f"`delta` should be >= 0, got {delta}")
         _check_clip(clip_max, clip_min)
-        sample = self.expert[0]
-        for key in (input_key, target_key):
-            if key not in sample:
-                raise KeyError(f"expert samples have no key {key!r} (keys: {sorted(sample)}); set `input_key`/`target_key`")
-        self.input_key, self.target_key = input_key, target_key
         self.target_embedding = target_embedding
         self.num_classes, self.embedding_dim = num_classes, embedding_dim
         self.hidden_sizes = tuple(hidden_sizes)
@@ -164,15 +160,9 @@ class DiscriminatorCallback(WeightingCallback):
         self.optimizer_kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.inference_batch_size = inference_batch_size
         self.discriminator = discriminator
-        self._optimizer: torch.optim.Optimizer | None = None
         self._num_disc_steps = 0
         self._pretrained = False
-        self._pending_state: dict[str, Any] | None = None
         self._last_metrics: dict[str, Tensor] = {}
-
-    @property
-    def state_key(self) -> str:
-        return self._generate_state_key(input_key=self.input_key, target_key=self.target_key, name=self.name)
 
     # ----------------------------------------------------------------- Lightning hooks
     @override
@@ -185,9 +175,7 @@ class DiscriminatorCallback(WeightingCallback):
         self.discriminator.to(self._device)
         if self._optimizer is None:
             self._optimizer = self.optimizer_class(self.discriminator.parameters(), **self.optimizer_kwargs)
-        if self._pending_state is not None:
-            self._load(self._pending_state)
-            self._pending_state = None
+        self._apply_pending_state()
 
     @override
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -216,13 +204,6 @@ class DiscriminatorCallback(WeightingCallback):
             "num_disc_steps": self._num_disc_steps,
             "pretrained": self._pretrained,
         }
-
-    @override
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if self._optimizer is None:  # before setup: apply once the networks exist
-            self._pending_state = state_dict
-        else:
-            self._load(state_dict)
 
     # ----------------------------------------------------------------- the rule
     def _batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
@@ -306,29 +287,16 @@ class DiscriminatorCallback(WeightingCallback):
     def _build_discriminator(self, pl_module: pl.LightningModule) -> Discriminator:
         sample = self.expert[0]
         x = torch.as_tensor(sample[self.input_key]).unsqueeze(0)
-        y = torch.as_tensor(sample[self.target_key])
         if self.shared_backbone:
             with torch.no_grad():
                 input_dim = pl_module.features(x.to(pl_module.device)).reshape(1, -1).shape[1]  # type: ignore[operator]
         else:
             input_dim = x.reshape(1, -1).shape[1]
-        emb = self.target_embedding
-        if isinstance(emb, str):
-            num_classes = self.num_classes
-            if emb != "identity" and num_classes is None:
-                num_classes = self._infer_num_classes()
-            dim = max(1, y.numel()) if emb == "identity" else self.embedding_dim
-            emb = make_target_embedding(emb, dim=dim, num_classes=num_classes, seed=self.seed)
+        emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim)
         # Seeded so that every DDP rank (and every rerun) starts from the same network.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             return Discriminator(input_dim, emb, hidden_sizes=self.hidden_sizes)
-
-    def _infer_num_classes(self) -> int:
-        tensors = getattr(self.union, "tensors", None)
-        if tensors is not None:
-            return int(tensors[self.target_key].max()) + 1
-        return max(int(torch.as_tensor(self.union[i][self.target_key]).max()) for i in range(len(self.union))) + 1
 
     def _load(self, state: dict[str, Any]) -> None:
         assert self.discriminator is not None and self._optimizer is not None

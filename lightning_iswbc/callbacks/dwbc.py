@@ -13,7 +13,7 @@ from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
-from lightning_iswbc.discriminator import TargetEmbedding, make_target_embedding
+from lightning_iswbc.discriminator import TargetEmbedding
 from lightning_iswbc.functional.dwbc import dwbc_discriminator_loss, dwbc_weights
 from lightning_iswbc.module import HasLogProb, require_method
 
@@ -60,6 +60,7 @@ class DWBCCallback(WeightingCallback):
         target_key: batch key of ``y``.
         target_embedding: ``"identity"``, ``"onehot"``, ``"random_projection"`` or a module.
         num_classes: labels for the one-hot embeddings (inferred when ``None``).
+        embedding_dim: dimension of the random projection (default 512).
         alpha: weight of the expert BC term (7.5 published).
         eta: class prior of the positive-unlabelled loss (0.5 published).
         update_every: discriminator update period in training steps (100 published).
@@ -77,6 +78,7 @@ class DWBCCallback(WeightingCallback):
         target_key: str = "action",
         target_embedding: str | TargetEmbedding = "identity",
         num_classes: int | None = None,
+        embedding_dim: int | None = None,
         alpha: float = 7.5,
         eta: float = 0.5,
         update_every: int = 100,
@@ -87,23 +89,17 @@ class DWBCCallback(WeightingCallback):
     ) -> None:
         # batch_size is kept for a uniform signature; each step draws as many expert samples
         # as the union batch has, as DWBC's two equal batches do.
-        super().__init__(expert, union, batch_size=batch_size, seed=seed, name=name)
+        super().__init__(expert, union, input_key=input_key, target_key=target_key, batch_size=batch_size,
+                         seed=seed, name=name)
         if not 0 < eta < 1:
             raise ValueError(f"`eta` should be in (0, 1), got {eta}")
         if update_every < 1:
             raise ValueError(f"`update_every` should be >= 1, got {update_every}")
-        self.input_key, self.target_key = input_key, target_key
-        self.target_embedding, self.num_classes = target_embedding, num_classes
+        self.target_embedding, self.num_classes, self.embedding_dim = target_embedding, num_classes, embedding_dim
         self.alpha, self.eta, self.update_every = alpha, eta, update_every
         self.optimizer_kwargs = {"lr": 1e-4, "weight_decay": 0.005} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.discriminator: DWBCDiscriminator | None = None
-        self._optimizer: torch.optim.Optimizer | None = None
         self._num_steps = 0
-        self._pending_state: dict[str, Any] | None = None
-
-    @property
-    def state_key(self) -> str:
-        return self._generate_state_key(input_key=self.input_key, target_key=self.target_key, name=self.name)
 
     @override
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
@@ -115,23 +111,15 @@ class DWBCCallback(WeightingCallback):
         # Built here, not in setup: the discriminator's size depends on log_prob's output,
         # which needs the module on its device.
         if self.discriminator is None:
-            sample = self.expert[0]
-            x, y = torch.as_tensor(sample[self.input_key]), torch.as_tensor(sample[self.target_key])
-            emb = self.target_embedding
-            if isinstance(emb, str):
-                n_cls = self.num_classes
-                if emb != "identity" and n_cls is None:
-                    n_cls = int(max(int(torch.as_tensor(self.union[i][self.target_key]).max()) for i in range(len(self.union)))) + 1
-                emb = make_target_embedding(emb, dim=max(1, y.numel()), num_classes=n_cls, seed=self.seed)
+            x = torch.as_tensor(self.expert[0][self.input_key])
+            emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.seed)
                 self.discriminator = DWBCDiscriminator(max(1, x.numel()), emb, self._log_prob_dim(pl_module))
         self.discriminator.to(self._device)
         if self._optimizer is None:
             self._optimizer = torch.optim.Adam(self.discriminator.parameters(), **self.optimizer_kwargs)
-        if self._pending_state is not None:
-            self._load(self._pending_state)
-            self._pending_state = None
+        self._apply_pending_state()
 
     @override
     def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
@@ -183,13 +171,6 @@ class DWBCCallback(WeightingCallback):
         assert self.discriminator is not None and self._optimizer is not None
         return {"discriminator": self.discriminator.state_dict(), "optimizer": self._optimizer.state_dict(),
                 "num_steps": self._num_steps}
-
-    @override
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if self._optimizer is None:  # before on_train_start: apply once the networks exist
-            self._pending_state = state_dict
-        else:
-            self._load(state_dict)
 
     def _load(self, state: dict[str, Any]) -> None:
         assert self.discriminator is not None and self._optimizer is not None

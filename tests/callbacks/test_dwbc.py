@@ -70,3 +70,15 @@ def test_dwbc_needs_log_prob() -> None:
     cb = DWBCCallback(expert, union, target_embedding="onehot")
     with pytest.raises(TypeError, match=r"DWBCCallback needs the LightningModule to define `log_prob\(self, batch\)"):
         quiet_trainer(max_epochs=1, callbacks=[cb]).fit(NoLogProb(), DataLoader(union, batch_size=32, collate_fn=batch_collate))
+
+
+def test_dwbc_random_projection_has_the_requested_dimension() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    cb = DWBCCallback(expert, union, target_embedding="random_projection", embedding_dim=16)
+    quiet_trainer(max_epochs=1, limit_train_batches=1, callbacks=[cb]).fit(
+        TinyClassifier(), DataLoader(union, batch_size=32, collate_fn=batch_collate)
+    )
+    assert cb.discriminator is not None
+    assert cb.discriminator.target_embedding.out_dim == 16
+    assert cb.discriminator.target_embedding.num_classes == 2  # inferred from the union's labels
