@@ -4,7 +4,7 @@ A little trusted data, a lot of imperfect data: a discriminator tells them apart
 every imperfect sample is weighted by the density ratio it implies.
 """
 
-from lightning_iswbc.callbacks import DiscriminatorCallback, DWBCCallback, WeightingCallback
+from lightning_iswbc.callbacks import DemoDICECallback, DiscriminatorCallback, DWBCCallback, WeightingCallback
 from lightning_iswbc.data import TensorDictDataset, UnionDataset, batch_collate, fetch_batch, make_union
 from lightning_iswbc.discriminator import (
     Discriminator,
@@ -21,6 +21,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Discriminator",
     "DWBCCallback",
+    "DemoDICECallback",
     "DiscriminatorCallback",
     "HasFeatures",
     "HasLogProb",

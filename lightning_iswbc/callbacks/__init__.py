@@ -1,7 +1,8 @@
 """Weighting callbacks: ISW-BC's discriminator and the baselines' rules on the same pieces."""
 
 from lightning_iswbc.callbacks._base import WeightingCallback
+from lightning_iswbc.callbacks.demodice import DemoDICECallback
 from lightning_iswbc.callbacks.discriminator import DiscriminatorCallback
 from lightning_iswbc.callbacks.dwbc import DWBCCallback, DWBCDiscriminator
 
-__all__ = ["DWBCCallback", "DWBCDiscriminator", "DiscriminatorCallback", "WeightingCallback"]
+__all__ = ["DWBCCallback", "DemoDICECallback", "DWBCDiscriminator", "DiscriminatorCallback", "WeightingCallback"]

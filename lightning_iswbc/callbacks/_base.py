@@ -169,6 +169,12 @@ class WeightingCallback(Callback):
             )
         return index
 
+    @staticmethod
+    def _log_due(trainer: pl.Trainer) -> bool:
+        """Whether this step's metrics would reach the logger (``Trainer(log_every_n_steps=...)``):
+        step metrics are only computed and logged then, which keeps per-step overhead low."""
+        return trainer.global_step % max(1, int(getattr(trainer, "log_every_n_steps", 50))) == 0
+
     def _make_target_embedding(
         self, spec: str | TargetEmbedding, num_classes: int | None, embedding_dim: int | None
     ) -> TargetEmbedding:

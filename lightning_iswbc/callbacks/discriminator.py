@@ -67,6 +67,9 @@ class DiscriminatorCallback(WeightingCallback):
         pretrain_steps: discriminator steps before training (pretrain and refresh).
         refresh_every_n_epochs: epochs between refreshes (refresh schedule).
         refresh_steps: discriminator steps per refresh (default ``pretrain_steps``).
+        disc_update_every: joint schedule: one discriminator step every this many training
+            batches (1, the published protocol, steps it on every batch); the batches in
+            between are weighted by the current discriminator.
         batch_size: expert and union samples per discriminator step (pretrain/refresh;
             joint uses as many expert samples as the union batch has).
         gradient_penalty: ``"interpolates"`` (the published code), ``"points"`` (the
@@ -116,6 +119,7 @@ class DiscriminatorCallback(WeightingCallback):
         pretrain_steps: int = 0,
         refresh_every_n_epochs: int = 1,
         refresh_steps: int | None = None,
+        disc_update_every: int = 1,
         batch_size: int = 256,
         gradient_penalty: Penalty | None = None,
         gp_coef: float = 1.0,
@@ -136,6 +140,8 @@ class DiscriminatorCallback(WeightingCallback):
             raise ValueError(f"`schedule` should be 'pretrain', 'joint' or 'refresh', got {schedule!r}")
         if schedule in ("pretrain", "refresh") and pretrain_steps < 1:
             raise ValueError(f"schedule={schedule!r} needs `pretrain_steps` >= 1, got {pretrain_steps}")
+        if disc_update_every < 1:
+            raise ValueError(f"`disc_update_every` should be >= 1, got {disc_update_every}")
         if refresh_every_n_epochs < 1:
             raise ValueError(f"`refresh_every_n_epochs` should be >= 1, got {refresh_every_n_epochs}")
         if gradient_penalty not in (None, "interpolates", "points"):
@@ -160,7 +166,10 @@ class DiscriminatorCallback(WeightingCallback):
         self.optimizer_kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.inference_batch_size = inference_batch_size
         self.discriminator = discriminator
+        self.disc_update_every = disc_update_every
         self._num_disc_steps = 0
+        self._num_batches = 0  # union batches seen by the joint schedule
+        self._zero_count = self._seen_count = 0
         self._pretrained = False
         self._last_metrics: dict[str, Tensor] = {}
 
@@ -202,6 +211,7 @@ class DiscriminatorCallback(WeightingCallback):
             "discriminator": self.discriminator.state_dict(),
             "optimizer": self._optimizer.state_dict(),
             "num_disc_steps": self._num_disc_steps,
+            "num_batches": self._num_batches,
             "pretrained": self._pretrained,
         }
 
@@ -210,17 +220,34 @@ class DiscriminatorCallback(WeightingCallback):
         if self.schedule != "joint":
             assert self._weights is not None
             return self._weights[index.to(self._device)]
-        with torch.no_grad():
-            logits = self._logits(pl_module, batch)
+        logits = self._joint_logits(trainer, pl_module, batch)
         w = self._postprocess(logits, require_nonzero=False)
-        n = len(index)
-        self._step(pl_module, self._draw(self.expert, n, self._step_generator(0, self._num_disc_steps)), batch)
-        pl_module.log_dict(self._last_metrics, on_step=True, on_epoch=False, batch_size=n)
-        pl_module.log("weights/batch_frac_zero", (w == 0).float().mean(), on_step=False, on_epoch=True, batch_size=n)
+        self._zero_count += int((w == 0).sum())
+        self._seen_count += len(w)
         return w
+
+    def _joint_logits(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:
+        """The union batch's logits under the pre-update discriminator; a discriminator step
+        on a fresh expert batch and this batch every ``disc_update_every`` batches (one
+        forward pass serves both)."""
+        n = len(batch[self.target_key])
+        if self._num_batches % self.disc_update_every == 0:
+            expert = self._draw(self.expert, n, self._step_generator(0, self._num_disc_steps))
+            logits = self._step(pl_module, expert, batch)
+            if self._log_due(trainer):
+                pl_module.log_dict(self._last_metrics, on_step=True, on_epoch=False, batch_size=n)
+        else:
+            with torch.no_grad():
+                logits = self._logits(pl_module, batch)
+        self._num_batches += 1
+        return logits
 
     def _on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if self.schedule == "joint":
+            if self._seen_count:
+                pl_module.log("weights/batch_frac_zero", self._zero_count / self._seen_count, on_step=False,
+                              on_epoch=True, batch_size=1)
+            self._zero_count = self._seen_count = 0
             self._refresh_union_weights(pl_module)
         elif self.schedule == "refresh" and (trainer.current_epoch + 1) % self.refresh_every_n_epochs == 0:
             self._fit(pl_module, self.refresh_steps)
@@ -257,7 +284,8 @@ class DiscriminatorCallback(WeightingCallback):
             g = self._step_generator(1, self._num_disc_steps)
             self._step(pl_module, self._draw(self.expert, self.batch_size, g), self._draw(self.union, self.batch_size, g))
 
-    def _step(self, pl_module: pl.LightningModule, expert: dict[str, Any], union: dict[str, Any]) -> None:
+    def _step(self, pl_module: pl.LightningModule, expert: dict[str, Any], union: dict[str, Any]) -> Tensor:
+        """One discriminator step; returns the union batch's pre-update logits (detached)."""
         disc, opt = self.discriminator, self._optimizer
         assert disc is not None and opt is not None
         g = self._step_generator(2, self._num_disc_steps)
@@ -283,6 +311,7 @@ class DiscriminatorCallback(WeightingCallback):
         self._num_disc_steps += 1
         acc_e, acc_u = discriminator_accuracy(le.detach(), lu.detach())
         self._last_metrics = {"disc/loss": loss.detach(), "disc/acc_expert": acc_e, "disc/acc_union": acc_u}
+        return lu.detach()
 
     def _build_discriminator(self, pl_module: pl.LightningModule) -> Discriminator:
         sample = self.expert[0]
@@ -303,5 +332,6 @@ class DiscriminatorCallback(WeightingCallback):
         self.discriminator.load_state_dict(state["discriminator"])
         self._optimizer.load_state_dict(state["optimizer"])
         self._num_disc_steps = int(state["num_disc_steps"])
+        self._num_batches = int(state.get("num_batches", 0))
         self._pretrained = bool(state["pretrained"])
         self._load_base_state(state)

@@ -1,5 +1,11 @@
 """Pure tensor maths of importance-weighted learning: no Lightning, no state."""
 
+from lightning_iswbc.functional.demodice import (
+    demodice_advantage,
+    demodice_nu_loss,
+    demodice_reward,
+    demodice_weights,
+)
 from lightning_iswbc.functional.dwbc import dwbc_discriminator_loss, dwbc_weights
 from lightning_iswbc.functional.losses import (
     discriminator_accuracy,
@@ -19,6 +25,10 @@ from lightning_iswbc.functional.weights import (
 
 __all__ = [
     "clip_weights",
+    "demodice_advantage",
+    "demodice_nu_loss",
+    "demodice_reward",
+    "demodice_weights",
     "density_ratio_from_logits",
     "discriminator_accuracy",
     "discriminator_loss",

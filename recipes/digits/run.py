@@ -197,7 +197,7 @@ def summarize(rows: list[dict[str, object]], cfg: Config) -> str:
     for setting in cfg.settings:
         for method in cfg.methods:
             rs = [r for r in rows if r["setting"] == setting and r["method"] == method]
-            col = lambda k: [float(r[k]) for r in rs if k in r]  # type: ignore[arg-type]  # noqa: E731
+            col = lambda k, rs=rs: [float(r[k]) for r in rs if k in r]  # type: ignore[arg-type]  # noqa: E731
             lines.append(
                 f"| {setting} | {method} | {ms(col('accuracy'))} | {ms(col('ess'), False)} | "
                 f"{ms(col('mean_w_clean'), False)} | {ms(col('mean_w_corrupted'), False)} | "

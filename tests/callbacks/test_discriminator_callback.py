@@ -77,6 +77,17 @@ def test_pretrain_batch_weights_are_the_union_weights_at_index() -> None:
     assert seen.max() <= 3.0
 
 
+def test_joint_disc_update_every_steps_the_discriminator_on_every_kth_batch() -> None:
+    expert, supp, bad = label_noise_problem()
+    union = make_union(expert, supp, is_corrupted=bad)
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(8,),
+                               disc_update_every=3)
+    model = TinyClassifier()
+    quiet_trainer(max_epochs=2, callbacks=[cb]).fit(model, loader(union))  # 5 batches per epoch
+    assert cb._num_disc_steps == 4  # batches 0, 3, 6, 9 of 10
+    assert len(model.seen_weights) == 10 and all(torch.isfinite(w).all() for w in model.seen_weights)
+
+
 def test_metrics_are_logged_with_namespaces() -> None:
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
@@ -162,6 +173,7 @@ def test_all_zero_weights_after_clipping_stop_training_with_a_reason() -> None:
         ({"gradient_penalty": "wgan"}, ValueError, "`gradient_penalty` should be"),
         ({"clip_max": 0.1, "clip_min": 0.2}, ValueError, "`clip_max` should be > `clip_min`"),
         ({"input_key": "state"}, KeyError, "no key 'state'"),
+        ({"disc_update_every": 0}, ValueError, "`disc_update_every` should be >= 1"),
     ],
 )
 def test_bad_settings_are_rejected(kwargs: dict, error: type, match: str) -> None:

@@ -32,7 +32,8 @@ def test_dwbc_callback_batch_reproduces_the_two_batch_loss() -> None:
     # Learning rates 0: recomputing the weights after the step must give what the batch got.
     cb = DWBCCallback(expert, union, target_embedding="onehot", update_every=1, optimizer_kwargs={"lr": 0.0})
     model = TinyClassifier(lr=0.0)
-    quiet_trainer(max_epochs=2, callbacks=[cb]).fit(model, DataLoader(union, batch_size=32, shuffle=True, collate_fn=batch_collate))
+    loader = DataLoader(union, batch_size=32, shuffle=True, collate_fn=batch_collate)
+    quiet_trainer(max_epochs=2, callbacks=[cb]).fit(model, loader)
     b = model.last_batch
     n = len(b["weight"]) // 2
     appended = b["index"] == -1

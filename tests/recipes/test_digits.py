@@ -40,7 +40,8 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
            "--disc-steps", "60", "--no-progress", "--out", str(tmp_path)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = list(csv.DictReader(open(tmp_path / "results.csv")))
+    with open(tmp_path / "results.csv") as f:
+        rows = list(csv.DictReader(f))
     assert [r["method"] for r in rows] == ["bc", "nbcu", "iswbc", "oracle"]
     assert all(0 <= float(r["accuracy"]) <= 1 for r in rows)
     assert float(rows[2]["mean_w_clean"]) > float(rows[2]["mean_w_corrupted"])
