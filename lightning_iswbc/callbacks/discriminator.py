@@ -75,6 +75,9 @@ class DiscriminatorCallback(WeightingCallback):
         gradient_penalty: ``"interpolates"`` (the published code), ``"points"`` (the
             paper's formula) or ``None``.
         gp_coef: coefficient of the gradient penalty.
+        gp_every: apply the penalty on every this-many-th discriminator step only, with its
+            coefficient multiplied by ``gp_every`` ("lazy regularisation", StyleGAN2): the
+            penalty's double backward is most of a step's cost. 1 (every step) is published.
         clip_max: cap on the weights.
         clip_min: weights ``<= clip_min`` become 0 (a threshold, the published semantics).
         delta: the paper's δ: weights ``< delta`` become 0.
@@ -123,6 +126,7 @@ class DiscriminatorCallback(WeightingCallback):
         batch_size: int = 256,
         gradient_penalty: Penalty | None = None,
         gp_coef: float = 1.0,
+        gp_every: int = 1,
         clip_max: float | None = None,
         clip_min: float | None = None,
         delta: float = 0.0,
@@ -148,6 +152,8 @@ class DiscriminatorCallback(WeightingCallback):
             raise ValueError(f"`gradient_penalty` should be 'interpolates', 'points' or None, got {gradient_penalty!r}")
         if gp_coef < 0:
             raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
+        if gp_every < 1:
+            raise ValueError(f"`gp_every` should be >= 1, got {gp_every}")
         if delta < 0:
             raise ValueError(f"`delta` should be >= 0, got {delta}")
         _check_clip(clip_max, clip_min)
@@ -160,7 +166,7 @@ class DiscriminatorCallback(WeightingCallback):
         self.refresh_every_n_epochs = refresh_every_n_epochs
         self.refresh_steps = pretrain_steps if refresh_steps is None else refresh_steps
         self.gradient_penalty: Penalty | None = gradient_penalty
-        self.gp_coef = gp_coef
+        self.gp_coef, self.gp_every = gp_coef, gp_every
         self.clip_max, self.clip_min, self.delta, self.normalize = clip_max, clip_min, delta, normalize
         self.optimizer_class = optimizer_class
         self.optimizer_kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
@@ -295,10 +301,11 @@ class DiscriminatorCallback(WeightingCallback):
             le, lu = disc.head(ze), disc.head(zu)
             loss = discriminator_loss(le, lu)
             total = loss
-            if self.gradient_penalty == "interpolates" and self.gp_coef > 0:
-                total = total + self.gp_coef * gradient_penalty_interpolates(disc.head, ze, zu, generator=g)
-            elif self.gradient_penalty == "points" and self.gp_coef > 0:
-                total = total + self.gp_coef * gradient_penalty_points(disc.head, torch.cat([ze, zu]))
+            coef = self.gp_coef * self.gp_every if self._num_disc_steps % self.gp_every == 0 else 0.0
+            if self.gradient_penalty == "interpolates" and coef > 0:
+                total = total + coef * gradient_penalty_interpolates(disc.head, ze, zu, generator=g)
+            elif self.gradient_penalty == "points" and coef > 0:
+                total = total + coef * gradient_penalty_points(disc.head, torch.cat([ze, zu]))
             opt.zero_grad(set_to_none=True)
             total.backward()
         if not torch.isfinite(total):

@@ -13,7 +13,12 @@ Variants: ``plain_nbcu`` (no Lightning, no DataLoader: index tensors, step Adam)
 penalty, written with ``lightning_iswbc.functional``), ``lightning_nbcu``,
 ``lightning_iswbc_joint`` (``DiscriminatorCallback``, joint, interpolate GP) and
 ``lightning_iswbc_pretrain`` (pretrain schedule; the discriminator's pretraining is
-not counted, it happens before the timed steps).
+not counted, it happens before the timed steps), and what the joint step is made of:
+``lightning_iswbc_joint_nogp`` (no gradient penalty), ``lightning_iswbc_joint_every2`` /
+``_every4`` (one discriminator step every 2 / 4 batches, ``disc_update_every``),
+``lightning_iswbc_joint_lazygp4`` (the penalty on every 4th discriminator step, ``gp_every``),
+their combination, and ``lightning_demodice`` (``DemoDICECallback``; needs ``--synthetic``
+or data with next states).
 """
 
 from __future__ import annotations
@@ -26,7 +31,14 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, RandomSampler
 
-from lightning_iswbc import Discriminator, DiscriminatorCallback, IdentityEmbedding, batch_collate, make_union
+from lightning_iswbc import (
+    DemoDICECallback,
+    Discriminator,
+    DiscriminatorCallback,
+    IdentityEmbedding,
+    batch_collate,
+    make_union,
+)
 from lightning_iswbc.functional import (
     discriminator_loss,
     gradient_penalty_interpolates,
@@ -81,19 +93,21 @@ def plain(expert: dict, supp: dict, steps: int, warmup: int, joint: bool) -> flo
     return steps / (time.perf_counter() - t0)
 
 
-def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str | None) -> float:
+def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str | None, **cb_kwargs) -> float:
     torch.manual_seed(0)
     union = make_union(expert, supp)
     module = PolicyModule(expert["obs"].shape[1], expert["action"].shape[1])
     callbacks: list[L.Callback] = [_Clock(warmup)]
-    if schedule is not None:
+    if schedule == "demodice":
+        callbacks.append(DemoDICECallback(expert, union, **cb_kwargs))
+    elif schedule is not None:
         callbacks.append(
             DiscriminatorCallback(
                 expert,
                 union,
                 schedule=schedule,
-                gradient_penalty="interpolates",
                 pretrain_steps=50 if schedule == "pretrain" else 0,
+                **{"gradient_penalty": "interpolates", **cb_kwargs},
             )
         )
     sampler = RandomSampler(union, replacement=True, num_samples=(steps + warmup) * BATCH)
@@ -114,12 +128,16 @@ def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str |
 
 
 def load(synthetic: bool, env: str) -> tuple[dict, dict]:
-    keys = ("obs", "action")
+    keys = ("obs", "action", "next_obs", "done", "is_init")
     if synthetic:
         g = torch.Generator().manual_seed(0)
-        e = {"obs": torch.randn(50, 11, generator=g), "action": torch.rand(50, 3, generator=g) * 2 - 1}
-        s = {"obs": torch.randn(15000, 11, generator=g), "action": torch.rand(15000, 3, generator=g) * 2 - 1}
-        return e, s
+
+        def fake(n: int) -> dict:
+            return {"obs": torch.randn(n, 11, generator=g), "action": torch.rand(n, 3, generator=g) * 2 - 1,
+                    "next_obs": torch.randn(n, 11, generator=g), "done": torch.zeros(n),
+                    "is_init": torch.arange(n) % 1000 == 0}
+
+        return fake(50), fake(15000)
     from recipes.mujoco.train import Config, load_data
 
     data = load_data(Config(env=env, setting="noisy_expert"))
@@ -143,6 +161,18 @@ def main() -> None:
         "lightning_nbcu": lambda: lightning(expert, supp, args.steps, args.warmup, None),
         "lightning_iswbc_joint": lambda: lightning(expert, supp, args.steps, args.warmup, "joint"),
         "lightning_iswbc_pretrain": lambda: lightning(expert, supp, args.steps, args.warmup, "pretrain"),
+        # What the joint step's cost is made of, and the cheaper joint settings:
+        "lightning_iswbc_joint_nogp": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
+                                                        gradient_penalty=None),
+        "lightning_iswbc_joint_every2": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
+                                                          disc_update_every=2),
+        "lightning_iswbc_joint_every4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
+                                                          disc_update_every=4),
+        "lightning_iswbc_joint_lazygp4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
+                                                           gp_every=4),
+        "lightning_iswbc_joint_every2_lazygp4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
+                                                                  disc_update_every=2, gp_every=4),
+        "lightning_demodice": lambda: lightning(expert, supp, args.steps, args.warmup, "demodice"),
     }
     if args.variants:
         variants = {k: variants[k] for k in args.variants.split(",")}

@@ -8,7 +8,7 @@ Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
   interpolate gradient penalty (the published MuJoCo protocol);
 - ``oracle``: BC on the expert data plus the clean part of the supplementary data;
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
-  ``DWBCCallback`` when the installed package has them.
+  ``DWBCCallback``.
 
 Run one by hand::
 
@@ -29,8 +29,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, RandomSampler
 
-import lightning_iswbc.callbacks as iswbc_callbacks
-from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union
+from lightning_iswbc import (
+    DemoDICECallback,
+    DiscriminatorCallback,
+    DWBCCallback,
+    TensorDictDataset,
+    batch_collate,
+    make_union,
+)
 from recipes.mujoco.data import OfflineData, ensure_minari, load_hdf5, load_minari, make_setting
 from recipes.mujoco.experts import EXPERT_DIR, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
@@ -123,12 +129,11 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
                     **cfg.extra,
                 )
             )
-        elif cfg.method in ("demodice", "dwbc"):
-            name = {"demodice": "DemoDICECallback", "dwbc": "DWBCCallback"}[cfg.method]
-            cls = getattr(iswbc_callbacks, name, None)
-            if cls is None:
-                raise NotImplementedError(f"this lightning_iswbc has no {name} yet; use bc, nbcu, iswbc or oracle")
-            callbacks.append(cls(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
+        elif cfg.method == "demodice":
+            # Cost network BCE + interpolate GP 0.1, ν with γ = 0.99 and α = 0 (published).
+            callbacks.append(DemoDICECallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
+        elif cfg.method == "dwbc":
+            callbacks.append(DWBCCallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
     # One "epoch" = one evaluation interval: epoch-end work (full-union weight refresh,
     # metrics) then runs once per evaluation instead of every len(union)/batch steps.
     g = torch.Generator().manual_seed(cfg.seed)

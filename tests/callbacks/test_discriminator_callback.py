@@ -88,6 +88,25 @@ def test_joint_disc_update_every_steps_the_discriminator_on_every_kth_batch() ->
     assert len(model.seen_weights) == 10 and all(torch.isfinite(w).all() for w in model.seen_weights)
 
 
+def test_lazy_gradient_penalty_is_applied_on_every_kth_discriminator_step(monkeypatch) -> None:
+    import lightning_iswbc.callbacks.discriminator as mod
+
+    calls: list[int] = []
+    real = mod.gradient_penalty_interpolates
+
+    def spy(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(cb._num_disc_steps)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mod, "gradient_penalty_interpolates", spy)
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="pretrain", pretrain_steps=9,
+                               hidden_sizes=(8,), gradient_penalty="interpolates", gp_every=4, batch_size=16)
+    quiet_trainer(max_steps=1, callbacks=[cb]).fit(TinyClassifier(), loader(union))
+    assert calls == [0, 4, 8]
+
+
 def test_metrics_are_logged_with_namespaces() -> None:
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
@@ -174,6 +193,7 @@ def test_all_zero_weights_after_clipping_stop_training_with_a_reason() -> None:
         ({"clip_max": 0.1, "clip_min": 0.2}, ValueError, "`clip_max` should be > `clip_min`"),
         ({"input_key": "state"}, KeyError, "no key 'state'"),
         ({"disc_update_every": 0}, ValueError, "`disc_update_every` should be >= 1"),
+        ({"gp_every": 0}, ValueError, "`gp_every` should be >= 1"),
     ],
 )
 def test_bad_settings_are_rejected(kwargs: dict, error: type, match: str) -> None:

@@ -17,7 +17,6 @@ pytest.importorskip("gymnasium")
 
 import lightning as L  # noqa: E402
 
-import lightning_iswbc.callbacks as cbs  # noqa: E402
 from recipes.mujoco.data import (  # noqa: E402
     collect,
     load_hdf5,
@@ -147,11 +146,6 @@ def test_log_prob_matches_torch_distributions():
 def test_each_method_trains(trajs, method):
     d = make_setting("noisy_expert", *trajs, subsample=2)
     cfg = Config(method=method, steps=4, batch_size=32, eval_every=4)
-    name = {"demodice": "DemoDICECallback", "dwbc": "DWBCCallback"}.get(method)
-    if name is not None and not hasattr(cbs, name):
-        with pytest.raises(NotImplementedError, match=f"no {name}"):
-            build(cfg, d)
-        return
     module, loader, callbacks = build(cfg, d)
     before = [p.detach().clone() for p in module.parameters()]
     L.Trainer(
@@ -164,7 +158,7 @@ def test_each_method_trains(trajs, method):
         accelerator="cpu",
     ).fit(module, loader)
     assert any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))
-    if method == "iswbc":
+    if method in ("iswbc", "demodice"):
         w = callbacks[0].weights
         assert w is not None and len(w) == len(loader.dataset) and (w >= 0).all()
     n_train = len(loader.dataset)
