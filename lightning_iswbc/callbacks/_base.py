@@ -77,6 +77,7 @@ class WeightingCallback(Callback):
             if key not in sample:
                 raise KeyError(f"expert samples have no key {key!r} (keys: {sorted(sample)}); set `input_key`/`target_key`")
         self.input_key, self.target_key = input_key, target_key
+        self.shared_backbone = False  # subclasses that read the learner's features set it
         self.union = union
         self.batch_size = batch_size
         self.sampler = sampler
@@ -168,6 +169,14 @@ class WeightingCallback(Callback):
                 f"callback), got [{int(index.min())}, {int(index.max())}]: is the loader reading another dataset?"
             )
         return index
+
+    def _encode(self, pl_module: pl.LightningModule, x: Tensor) -> Tensor:
+        """``x``, or ``pl_module.features(x)`` with the gradient stopped under ``shared_backbone``:
+        the weighting networks never train the learner's backbone."""
+        if not self.shared_backbone:
+            return x
+        with torch.no_grad():
+            return pl_module.features(x).detach()  # type: ignore[operator]
 
     @staticmethod
     def _log_due(trainer: pl.Trainer) -> bool:

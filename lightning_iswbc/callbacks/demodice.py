@@ -125,7 +125,11 @@ class DemoDICECallback(DiscriminatorCallback):
         self.alpha, self.gamma, self.nu_gp_coef = alpha, gamma, nu_gp_coef
         self.nu_hidden_sizes = tuple(nu_hidden_sizes)
         self.nu_optimizer_kwargs = {"lr": 3e-4} if nu_optimizer_kwargs is None else dict(nu_optimizer_kwargs)
-        self._initial_states = None if initial_states is None else TensorDictDataset({input_key: initial_states})
+        self._initial_states: tuple[Dataset[Any], Tensor] | None = None
+        if initial_states is not None:
+            if len(initial_states) == 0:
+                raise ValueError("`initial_states` is empty: DemoDICE needs at least one initial state")
+            self._initial_states = (TensorDictDataset({input_key: initial_states}), torch.arange(len(initial_states)))
         self.nu: nn.Module | None = None
         self._nu_optimizer: torch.optim.Optimizer | None = None
 
@@ -164,7 +168,7 @@ class DemoDICECallback(DiscriminatorCallback):
         g = self._step_generator(3, self._num_disc_steps)
         reward = demodice_reward(self._step(pl_module, expert, batch))  # cost step; pre-update logits
         s, s_next = self._encode(pl_module, batch[self.input_key]), self._encode(pl_module, batch[self.next_input_key])
-        s0 = self._encode(pl_module, self._draw(self._initial_states, n, g)[self.input_key])
+        s0 = self._encode(pl_module, self._draw_initial_states(n, g))
         with torch.enable_grad():
             values = self._nu(torch.cat([s, s_next, s0]))
             v, v_next, v0 = values[:n], values[n : 2 * n], values[2 * n :]
@@ -220,21 +224,32 @@ class DemoDICECallback(DiscriminatorCallback):
                     "the loader or collate function dropped it"
                 )
 
-    def _collect_initial_states(self) -> TensorDictDataset:
+    def _collect_initial_states(self) -> tuple[Dataset[Any], Tensor]:
+        """(dataset, indices) of the initial states: the union and its ``init_key`` flags,
+        read with one tensor op for tensor unions and in batches otherwise."""
         assert self.init_key is not None
         tensors = getattr(self.union, "tensors", None)
         if tensors is not None:
-            flags, states = tensors[self.init_key].bool().reshape(-1), tensors[self.input_key]
-            chosen = states[flags]
+            flags = tensors[self.init_key].bool().reshape(-1)
         else:
-            idx = [i for i in range(len(self.union)) if bool(torch.as_tensor(self.union[i][self.init_key]))]
-            chosen = fetch_batch(self.union, torch.tensor(idx, dtype=torch.long))[self.input_key] if idx else torch.empty(0)
-        if len(chosen) == 0:
+            n, chunk = len(self.union), self.inference_batch_size
+            flags = torch.cat([
+                torch.as_tensor(fetch_batch(self.union, torch.arange(lo, min(n, lo + chunk)))[self.init_key]).bool().reshape(-1)
+                for lo in range(0, n, chunk)
+            ])  # fmt: skip
+        idx = flags.nonzero().reshape(-1)
+        if len(idx) == 0:
             raise ValueError(
                 f"no union sample has {self.init_key!r} set, so DemoDICE has no initial states; flag the first "
                 "transition of each trajectory, or pass `initial_states`"
             )
-        return TensorDictDataset({self.input_key: chosen})
+        return self.union, idx
+
+    def _draw_initial_states(self, n: int, g: torch.Generator) -> Tensor:
+        assert self._initial_states is not None
+        source, idx = self._initial_states
+        pick = idx[torch.randint(len(idx), (n,), generator=g)]
+        return self._to_device(fetch_batch(source, pick))[self.input_key]
 
     def _build_nu(self, pl_module: pl.LightningModule) -> nn.Module:
         x = torch.as_tensor(self.expert[0][self.input_key]).unsqueeze(0)

@@ -274,12 +274,6 @@ class DiscriminatorCallback(WeightingCallback):
         self._set_union_weights(self._postprocess(logits))
 
     # ----------------------------------------------------------------- discriminator
-    def _encode(self, pl_module: pl.LightningModule, x: Tensor) -> Tensor:
-        if not self.shared_backbone:
-            return x
-        with torch.no_grad():  # gradient stopped: the discriminator never trains the backbone
-            return pl_module.features(x).detach()  # type: ignore[operator]
-
     def _logits(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:
         assert self.discriminator is not None
         x = self._encode(pl_module, batch[self.input_key])

@@ -15,7 +15,7 @@ from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
 from lightning_iswbc.discriminator import TargetEmbedding
 from lightning_iswbc.functional.dwbc import dwbc_discriminator_loss, dwbc_weights
-from lightning_iswbc.module import HasLogProb, require_method
+from lightning_iswbc.module import HasFeatures, HasLogProb, require_method
 
 __all__ = ["DWBCCallback", "DWBCDiscriminator"]
 
@@ -61,6 +61,8 @@ class DWBCCallback(WeightingCallback):
         target_embedding: ``"identity"``, ``"onehot"``, ``"random_projection"`` or a module.
         num_classes: labels for the one-hot embeddings (inferred when ``None``).
         embedding_dim: dimension of the random projection (default 512).
+        shared_backbone: feed the discriminator ``pl_module.features(x)`` (gradient stopped)
+            instead of ``x``: DWBC on pixels, extended to the CNN as the paper did for Atari.
         alpha: weight of the expert BC term (7.5 published).
         eta: class prior of the positive-unlabelled loss (0.5 published).
         update_every: discriminator update period in training steps (100 published).
@@ -79,6 +81,7 @@ class DWBCCallback(WeightingCallback):
         target_embedding: str | TargetEmbedding = "identity",
         num_classes: int | None = None,
         embedding_dim: int | None = None,
+        shared_backbone: bool = False,
         alpha: float = 7.5,
         eta: float = 0.5,
         update_every: int = 100,
@@ -97,6 +100,7 @@ class DWBCCallback(WeightingCallback):
             raise ValueError(f"`update_every` should be >= 1, got {update_every}")
         self.target_embedding, self.num_classes, self.embedding_dim = target_embedding, num_classes, embedding_dim
         self.alpha, self.eta, self.update_every = alpha, eta, update_every
+        self.shared_backbone = shared_backbone
         self.optimizer_kwargs = {"lr": 1e-4, "weight_decay": 0.005} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.discriminator: DWBCDiscriminator | None = None
         self._num_steps = 0
@@ -105,17 +109,20 @@ class DWBCCallback(WeightingCallback):
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         super().setup(trainer, pl_module, stage)
         require_method(pl_module, HasLogProb, "DWBCCallback")
+        if self.shared_backbone:
+            require_method(pl_module, HasFeatures, "shared_backbone=True")
 
     @override
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         # Built here, not in setup: the discriminator's size depends on log_prob's output,
         # which needs the module on its device.
         if self.discriminator is None:
-            x = torch.as_tensor(self.expert[0][self.input_key])
+            x = torch.as_tensor(self.expert[0][self.input_key]).unsqueeze(0).to(pl_module.device)
+            x = self._encode(pl_module, x)
             emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.seed)
-                self.discriminator = DWBCDiscriminator(max(1, x.numel()), emb, self._log_prob_dim(pl_module))
+                self.discriminator = DWBCDiscriminator(max(1, x[0].numel()), emb, self._log_prob_dim(pl_module))
         self.discriminator.to(self._device)
         if self._optimizer is None:
             self._optimizer = torch.optim.Adam(self.discriminator.parameters(), **self.optimizer_kwargs)
@@ -131,8 +138,8 @@ class DWBCCallback(WeightingCallback):
         expert = self._draw(self.expert, n_u, self._step_generator(0, self._num_steps))
         with torch.no_grad():
             lp_e, lp_u = pl_module.log_prob(expert), pl_module.log_prob(batch)  # type: ignore[operator]
-        d_e = disc(expert[self.input_key], expert[self.target_key], lp_e)
-        d_u = disc(batch[self.input_key], batch[self.target_key], lp_u)
+        d_e = disc(self._encode(pl_module, expert[self.input_key]), expert[self.target_key], lp_e)
+        d_u = disc(self._encode(pl_module, batch[self.input_key]), batch[self.target_key], lp_u)
         if self._num_steps % self.update_every == 0 and other.any():
             self._update(d_e, d_u[other])
         w_e, w_o = dwbc_weights(d_e, d_u, alpha=self.alpha, eta=self.eta)

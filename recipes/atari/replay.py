@@ -115,9 +115,13 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
     Args:
         slices: dicts with ``observation``, ``action`` and ``terminal`` arrays
             (from :func:`read_checkpoint`).
+        with_next: samples also carry ``next_obs`` (the stack after the step; the same
+            stack where the episode or the slice ends), ``done`` (1.0 at a terminal or a
+            slice end) and ``is_init`` (the first step of an episode or a slice), which
+            DemoDICE needs. Built at sampling time too: nothing more is stored.
     """
 
-    def __init__(self, slices: Sequence[dict[str, np.ndarray]]) -> None:
+    def __init__(self, slices: Sequence[dict[str, np.ndarray]], with_next: bool = False) -> None:
         if not slices:
             raise ValueError("ReplayDataset needs at least one replay slice")
         # One zero frame appended: the padding of every stack, so a batch is one gather.
@@ -130,6 +134,7 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
         cut[torch.as_tensor(ends - 1)] = True
         self._cut = cut  # a stack never reaches back past a cut
         self.slice_ends = ends
+        self.with_next = with_next
         if (self.actions < 0).any():
             raise ValueError("actions should be >= 0 (indices into the game's minimal action set)")
 
@@ -157,7 +162,21 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
     def __getitems__(self, indices: Sequence[int] | Tensor) -> dict[str, Tensor]:
         idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
         src, _ = self.stack_indices(idx)
-        return {"obs": self.frames[src], "action": self.actions[idx].long()}
+        out = {"obs": self.frames[src], "action": self.actions[idx].long()}
+        if self.with_next:
+            end = self._cut[idx]
+            nxt, _ = self.stack_indices(torch.where(end, idx, idx + 1))
+            out["next_obs"] = self.frames[nxt]
+            out["done"] = end.float()
+            out["is_init"] = (idx == 0) | self._cut[(idx - 1).clamp(min=0)]
+        return out
+
+    def initial_indices(self) -> Tensor:
+        """Indices of the first step of every episode (and slice)."""
+        starts = torch.zeros(len(self), dtype=torch.bool)
+        starts[0] = True
+        starts[1:] = self._cut[:-1]
+        return starts.nonzero().reshape(-1)
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         b = self.__getitems__([int(index)])
@@ -202,8 +221,9 @@ class ReplayUnion(UnionDataset):
         expert: dict[str, np.ndarray],
         supplementary: Sequence[dict[str, np.ndarray]],
         is_corrupted: Tensor | None = None,
+        with_next: bool = False,
     ) -> None:
-        self.all = ReplayDataset([expert, *supplementary])
+        self.all = ReplayDataset([expert, *supplementary], with_next=with_next)
         n_e = len(expert["action"])
         self.expert_data = ReplayView(self.all, 0, n_e)
         self.supplementary_data = ReplayView(self.all, n_e, len(self.all))
@@ -283,13 +303,15 @@ def load_setting(
     noisy_ckpt: int = 45,
     num_actions: int | None = None,
     seed: int = 0,
+    with_next: bool = False,
 ) -> ReplayData:
     """Expert = checkpoint ``expert_ckpt``, supplementary = ``supplementary_ckpts``,
     the first ``first`` transitions of each.
 
     ``setting="noisy_expert"`` replaces the actions of checkpoint ``noisy_ckpt`` by
     uniform random actions (seeded), and flags those samples as corrupted (diagnostics
-    only; the learners never see the flags).
+    only; the learners never see the flags). ``with_next`` adds ``next_obs``, ``done`` and
+    ``is_init`` to every sample (DemoDICE).
 
     Raises:
         ValueError: on an unknown setting or a noisy checkpoint that is not supplementary.
@@ -309,5 +331,7 @@ def load_setting(
             rng = np.random.default_rng([seed, c])
             s["action"] = rng.integers(num_actions, size=len(s["action"])).astype(np.int32)
         flags.append(np.full(len(s["action"]), noisy))
-    union = ReplayUnion(expert, supp, torch.from_numpy(np.concatenate(flags)) if setting == "noisy_expert" else None)
+    union = ReplayUnion(
+        expert, supp, torch.from_numpy(np.concatenate(flags)) if setting == "noisy_expert" else None, with_next=with_next
+    )
     return ReplayData(union=union, expert=union.expert_data, num_actions=num_actions)

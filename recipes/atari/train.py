@@ -10,7 +10,8 @@ Reads top to bottom: the config, the network, the LightningModule, the method ta
   the policy's own 512-d features (shared backbone, gradient stopped), the action as a
   frozen random projection of its one-hot code, joint schedule, clipped weights;
 - ``iswbc_cnn``: the same with a separate CNN discriminator (the paper's Figure 12 ablation);
-- ``demodice`` / ``dwbc``: the package's baseline callbacks, when it has them.
+- ``demodice`` / ``dwbc``: the package's ``DemoDICECallback`` / ``DWBCCallback`` on the
+  policy's features (shared backbone), the action as the same random projection.
 """
 
 from __future__ import annotations
@@ -24,10 +25,11 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
-import lightning_iswbc
 from lightning_iswbc import (
+    DemoDICECallback,
     Discriminator,
     DiscriminatorCallback,
+    DWBCCallback,
     RandomProjectionEmbedding,
     batch_collate,
     weighted_mean,
@@ -155,17 +157,20 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
             data.expert, data.union, **common, discriminator=disc, schedule="joint",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
         )  # fmt: skip
-    if cfg.method in ("demodice", "dwbc"):
-        name = {"demodice": "DemoDICECallback", "dwbc": "DWBCCallback"}[cfg.method]
-        cls = getattr(lightning_iswbc.callbacks, name, None)
-        if cls is None:
-            raise ValueError(
-                f"method {cfg.method!r} needs lightning_iswbc.callbacks.{name}, which this version of the "
-                "package does not have yet"
-            )
-        # The package's baseline callbacks have no shared-backbone or encoder option yet: their
-        # networks read the flattened frames (see README, "Not run here").
-        return cls(data.expert, data.union, **common, target_embedding="onehot", num_classes=data.num_actions, **cfg.extra)
+    if cfg.method == "demodice":
+        # Cost network and ν on the policy's features (shared backbone), as the paper extends
+        # DemoDICE to the CNN; s0 = the first stack of every episode in the union.
+        s0 = data.union.all.__getitems__(data.union.all.initial_indices())["obs"]
+        return DemoDICECallback(
+            data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
+            embedding_dim=512, hidden_sizes=hidden, shared_backbone=True, init_key=None, initial_states=s0,
+            optimizer_kwargs={"lr": cfg.lr}, **cfg.extra,
+        )  # fmt: skip
+    if cfg.method == "dwbc":
+        return DWBCCallback(
+            data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
+            embedding_dim=512, shared_backbone=True, **cfg.extra,
+        )  # fmt: skip
     return None
 
 
@@ -189,7 +194,7 @@ def run(cfg: Config) -> dict:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     data = load_setting(
         cfg.data_dir, cfg.setting, expert_ckpt=cfg.expert_ckpt, supplementary_ckpts=cfg.supplementary_ckpts,
-        first=cfg.first, noisy_ckpt=cfg.noisy_ckpt, seed=cfg.seed,
+        first=cfg.first, noisy_ckpt=cfg.noisy_ckpt, seed=cfg.seed, with_next=cfg.method == "demodice",
     )  # fmt: skip
     from recipes.atari.envs import num_actions
 

@@ -173,3 +173,28 @@ def test_demodice_resume_is_exact(tmp_path: Path) -> None:
             assert torch.equal(a, b)
     for a, b in zip(model_full.parameters(), model_res.parameters()):
         assert torch.equal(a, b)
+
+
+class ListDataset(torch.utils.data.Dataset):
+    """A map-style dataset of dict samples without ``__getitems__`` (the generic path)."""
+
+    def __init__(self, tensors: dict) -> None:
+        self.tensors_, self.n = tensors, len(next(iter(tensors.values())))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        return {k: v[i] for k, v in self.tensors_.items()}
+
+
+def test_demodice_finds_initial_states_in_a_map_style_union() -> None:
+    expert, supp, _ = chain_problem(n_traj=4, length=5)
+    union = make_union(ListDataset(expert), ListDataset(supp))
+    assert not hasattr(union, "tensors")
+    cb = small_callback(expert, union, inference_batch_size=7)
+    quiet_trainer(max_steps=2, callbacks=[cb]).fit(TinyPolicy(), DataLoader(union, batch_size=8, collate_fn=batch_collate))
+    assert cb._initial_states is not None
+    source, idx = cb._initial_states
+    # 2 expert + 4 supplementary trajectories of 5 steps: initial states at 0, 5, 10, ...
+    assert source is union and idx.tolist() == [0, 5, 10, 15, 20, 25]

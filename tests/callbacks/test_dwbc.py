@@ -83,3 +83,16 @@ def test_dwbc_random_projection_has_the_requested_dimension() -> None:
     assert cb.discriminator is not None
     assert cb.discriminator.target_embedding.out_dim == 16
     assert cb.discriminator.target_embedding.num_classes == 2  # inferred from the union's labels
+
+
+def test_dwbc_shared_backbone_reads_features_without_training_them() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    cb = DWBCCallback(expert, union, target_embedding="onehot", shared_backbone=True, update_every=1)
+    model = TinyClassifier(lr=0.0)  # the learner does not move: only the discriminator could
+    before = [p.detach().clone() for p in model.body.parameters()]
+    quiet_trainer(max_epochs=1, callbacks=[cb]).fit(model, DataLoader(union, batch_size=32, collate_fn=batch_collate))
+    assert cb.discriminator is not None
+    assert cb.discriminator.sa[0].in_features == 16 + 2  # TinyClassifier's 16 features + one-hot label
+    for a, b in zip(before, model.body.parameters()):
+        assert torch.equal(a, b)

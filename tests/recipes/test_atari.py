@@ -168,20 +168,32 @@ def test_policy_normalises_uint8_and_exposes_features():
     assert torch.allclose(loss, -2 * lp[2] / 3)
 
 
-def test_unknown_method_and_missing_baseline(replay_dir):
+def test_transitions_carry_next_stack_done_and_initial_flags(replay_dir):
+    ds = ReplayDataset([read_checkpoint(str(replay_dir), 49)], with_next=True)
+    b = ds.__getitems__([0, 8, 9, 10, 39])
+    # Frame i holds i + 1; 9 is terminal, 39 ends the slice: their next stack is their own.
+    assert b["next_obs"][:, :, 0, 0].tolist() == [[0, 0, 1, 2], [7, 8, 9, 10], [7, 8, 9, 10], [0, 0, 11, 12], [37, 38, 39, 40]]
+    assert b["done"].tolist() == [0.0, 0.0, 1.0, 0.0, 1.0]
+    assert b["is_init"].tolist() == [True, False, False, True, False]
+    assert ds.initial_indices().tolist() == [0, 10, 26]
+    assert "next_obs" not in ReplayDataset([read_checkpoint(str(replay_dir), 49)]).__getitems__([0])
+
+
+def test_every_method_builds_its_callback(replay_dir):
+    from lightning_iswbc import DemoDICECallback, DiscriminatorCallback, DWBCCallback
     from recipes.atari.train import Config, run, weighting_callback
 
     with pytest.raises(ValueError, match="`method` should be one of"):
         run(Config(data_dir=str(replay_dir), method="gail"))
-    import lightning_iswbc.callbacks as cbs
-
-    data = load_setting(str(replay_dir), first=20, num_actions=9)
-    for method, name in (("dwbc", "DWBCCallback"), ("demodice", "DemoDICECallback")):
-        if not hasattr(cbs, name):
-            with pytest.raises(ValueError, match=name):
-                weighting_callback(Config(method=method), data)
-        else:
-            assert isinstance(weighting_callback(Config(method=method), data), getattr(cbs, name))
+    data = load_setting(str(replay_dir), first=20, num_actions=9, with_next=True)
+    expected = {"bc": None, "nbcu": None, "iswbc": DiscriminatorCallback, "iswbc_cnn": DiscriminatorCallback,
+                "dwbc": DWBCCallback, "demodice": DemoDICECallback}  # fmt: skip
+    for method, cls in expected.items():
+        cb = weighting_callback(Config(method=method), data)
+        assert (cb is None) if cls is None else type(cb) is cls, method
+    cb = weighting_callback(Config(method="demodice"), data)
+    source, idx = cb._initial_states
+    assert len(idx) == 5 * 2  # each 20-step slice holds its own start and the episode after step 9
 
 
 def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
@@ -192,7 +204,7 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
         _write(game, c, 30, terminal_at=(12,))
     (game / "scores.json").write_text(json.dumps({"random": {"mean": 100.0}, "ckpt49": {"mean": 1100.0}}))
     out = tmp_path / "out"
-    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc,dwbc", "--seeds", "0",
+    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc,dwbc,demodice", "--seeds", "0",
             "--steps", "2", "--batch-size", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
             "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
     proc = subprocess.run([sys.executable, "-m", "recipes.atari.benchmark", *args], cwd=ROOT, capture_output=True,
@@ -202,7 +214,7 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
 
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["method"] for r in rows] == ["bc", "iswbc", "dwbc"]
+    assert [r["method"] for r in rows] == ["bc", "iswbc", "dwbc", "demodice"]
     assert {r["setting"] for r in rows} == {"noisy_expert"}
     assert float(rows[1]["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in rows[1]
     table = (out / "results.md").read_text()
