@@ -175,6 +175,8 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--epochs", type=int, default=None, help="classifier epochs (DomainNet default 100)")
     p.add_argument("--disc-epochs", type=int, default=None, help="discriminator epochs (DomainNet default 100)")
     p.add_argument("--clip-max", type=float, default=10.0)
+    p.add_argument("--disc-input", choices=("features", "classifier"), default="features",
+                   help="ISW-BC discriminator input: the frozen features (paper) or the classifier's hidden layer")
     p.add_argument("--clip-min", type=float, default=None, help="0.9 reproduces the published clip slip")
     p.add_argument("--match-steps", action="store_true",
                    help="train BC for as many SGD steps as the union methods (not the paper's protocol)")
@@ -198,6 +200,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
                        image_size=a.image_size or backbone.image_size)
     train = replace(train, epochs=a.epochs or train.epochs, disc_epochs=a.disc_epochs or train.disc_epochs,
                     clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress,
+                    disc_input=a.disc_input,
                     match_steps=a.match_steps)
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:

@@ -71,7 +71,7 @@ class Config:
     methods: tuple[str, ...] = ("bc", "nbcu", "iswbc")
     data_seed: int = 0
     backbone: BackboneSpec = BackboneSpec()
-    train: TrainConfig = TrainConfig()
+    train: TrainConfig = TrainConfig(disc_input="classifier")
     cache_dir: Path | None = None
 
 
@@ -212,6 +212,9 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--disc-epochs", type=int, default=None)
     p.add_argument("--clip-max", type=float, default=10.0)
+    p.add_argument("--disc-input", choices=("features", "classifier"), default="classifier",
+                   help="ISW-BC discriminator input: the classifier's hidden layer, re-fitted every 10 epochs "
+                        "(default: it can tell whether a label fits its image) or the frozen features")
     p.add_argument("--clip-min", type=float, default=None)
     p.add_argument("--cache-dir", type=Path, default=None)
     p.add_argument("--progress", action="store_true")
@@ -222,7 +225,8 @@ def parse_args(argv: list[str] | None = None) -> Config:
                        image_size=a.image_size or backbone.image_size)
     train = STANDIN_TRAIN if standin else TrainConfig()
     train = replace(train, epochs=a.epochs or train.epochs, disc_epochs=a.disc_epochs or train.disc_epochs,
-                    clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress)
+                    clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress,
+                    disc_input=a.disc_input)
     methods = tuple(a.methods.split(","))
     bad = [m for m in methods if m not in METHODS]
     if bad:

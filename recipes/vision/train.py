@@ -76,6 +76,12 @@ class TrainConfig:
         dwbc_eta: DWBC's eta, the positive-unlabelled class prior (0.5).
         dwbc_update_every: DWBC discriminator update period in steps. Xu et al. update every
             100 steps over 5e5; a classifier here takes ~1e3 steps in all, so every step.
+        disc_input: what the ISW-BC discriminator reads: ``"features"`` (the frozen
+            backbone features, the paper's protocol: fitted once, then frozen) or
+            ``"classifier"`` (the classifier's own last hidden layer, gradient stopped, re-fitted
+            every ``refresh_every`` epochs: the digits job's setting, for label noise, where
+            the frozen features say little about whether a label fits its image).
+        refresh_every: epochs between discriminator refits with ``disc_input="classifier"``.
         match_steps: train BC for as many SGD steps as NBCU / ISW-BC take (its epochs scaled
             by union batches / trusted batches). The paper counts epochs, so BC on a small
             trusted set takes several times fewer steps; this isolates that effect.
@@ -100,6 +106,8 @@ class TrainConfig:
     dwbc_alpha: float = 7.5
     dwbc_eta: float = 0.5
     dwbc_update_every: int = 1
+    disc_input: str = "features"
+    refresh_every: int = 10
     match_steps: bool = False
     accelerator: str = "auto"
     progress: bool = False
@@ -120,6 +128,10 @@ class FeatureClassifier(pl.LightningModule):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x)
+
+    def features(self, x: Tensor) -> Tensor:
+        """The last hidden layer: what a shared-backbone discriminator reads."""
+        return self.net[:-1](x)
 
     def log_prob(self, batch: dict[str, Tensor]) -> Tensor:
         """Per-sample ``log p(label | features)``: what DWBC's discriminator reads."""
@@ -163,10 +175,14 @@ def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_class
                         seed: int):  # noqa: ANN001, ANN202
     steps = cfg.disc_epochs * math.ceil(len(union) / cfg.batch_size)
     if method == "iswbc":
+        if cfg.disc_input not in ("features", "classifier"):
+            raise ValueError(f"`disc_input` should be 'features' or 'classifier', got {cfg.disc_input!r}")
+        shared = cfg.disc_input == "classifier"
         return DiscriminatorCallback(
             expert, union, input_key="features", target_key="label", target_embedding="random_projection",
             num_classes=num_classes, embedding_dim=cfg.embedding_dim, hidden_sizes=cfg.disc_hidden_sizes,
-            schedule="pretrain", pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
+            schedule="refresh" if shared else "pretrain", shared_backbone=shared,
+            refresh_every_n_epochs=cfg.refresh_every, pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
             clip_min=cfg.clip_min, gradient_penalty=cfg.gradient_penalty, gp_coef=cfg.gp_coef,
             optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
     if not has_dwbc():

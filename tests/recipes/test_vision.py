@@ -205,6 +205,24 @@ def test_run_method_learns_and_weights_the_union(method: str) -> None:
         run_method("demodice", expert, supp, test, 3, cfg, seed=0)
 
 
+def test_classifier_input_discriminator_finds_flipped_labels() -> None:
+    from torchmetrics.functional.classification import binary_auroc
+
+    expert, test = _blobs(60, 0.0, 0), _blobs(200, 0.0, 2)
+    supp = _blobs(300, 0.0, 1)
+    bad = torch.rand(300, generator=torch.Generator().manual_seed(5)) < 0.4
+    supp["label"] = torch.where(bad, (supp["label"] + 1) % 3, supp["label"])
+    cfg = TrainConfig(epochs=20, disc_epochs=10, batch_size=32, hidden_sizes=(32,), disc_hidden_sizes=(64,),
+                      embedding_dim=8, accelerator="cpu", disc_input="classifier", refresh_every=5)
+    r = run_method("iswbc", expert, supp, test, 3, cfg, seed=0)
+    assert r.weights is not None
+    auc = float(binary_auroc(r.weights[60:], (~bad).long()))
+    assert auc > 0.8, auc  # the weights rank correctly labelled images above flipped ones
+    assert r.accuracy > 0.8
+    with pytest.raises(ValueError, match="`disc_input` should be"):
+        run_method("iswbc", expert, supp, test, 3, TrainConfig(disc_input="pixels", accelerator="cpu"), seed=0)
+
+
 # ----------------------------------------------------------------------------- commands
 def _run(args: list[str]) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "2"}
