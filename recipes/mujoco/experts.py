@@ -77,12 +77,56 @@ class LinearExpert:
         return cls(**{k: (v if v.ndim else float(v)) for k, v in kw.items()})
 
 
-def load_expert(env_id: str, directory: str | Path = EXPERT_DIR) -> LinearExpert:
+@dataclass
+class MLPExpert:
+    """A deterministic MLP policy ``a = tanh(W_k relu(... relu(W_0 s + b_0) ...) + b_k)``: the
+    mean action of an SB3 SAC actor (for the tasks where linear ARS did not learn to move
+    in the time we had).
+
+    Attributes:
+        weights: the layers' weight matrices ``[out, in]``, first layer first.
+        biases: their biases.
+        mean_return, std_return, random_return: as for :class:`LinearExpert`.
+    """
+
+    weights: list[np.ndarray]
+    biases: list[np.ndarray]
+    mean_return: float = float("nan")
+    std_return: float = float("nan")
+    random_return: float = float("nan")
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action for one observation (or a batch)."""
+        h = np.asarray(obs, np.float64)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ w.T + b
+            if i < len(self.weights) - 1:
+                h = np.maximum(h, 0.0)
+        return np.tanh(h).astype(np.float32)
+
+    def save(self, path: str | Path) -> None:
+        """Write the expert to ``path`` (``.npz``, ``kind="mlp"``)."""
+        arrays = {f"w{i}": w for i, w in enumerate(self.weights)} | {f"b{i}": b for i, b in enumerate(self.biases)}
+        np.savez(path, kind=np.asarray("mlp"), mean_return=self.mean_return, std_return=self.std_return,
+                 random_return=self.random_return, **arrays)  # fmt: skip
+
+    @classmethod
+    def load(cls, path: str | Path) -> MLPExpert:
+        """Read an expert written by :meth:`save`."""
+        with np.load(path) as f:
+            n = sum(1 for k in f.files if k.startswith("w"))
+            return cls([f[f"w{i}"] for i in range(n)], [f[f"b{i}"] for i in range(n)], float(f["mean_return"]),
+                       float(f["std_return"]), float(f["random_return"]))  # fmt: skip
+
+
+def load_expert(env_id: str, directory: str | Path = EXPERT_DIR) -> LinearExpert | MLPExpert:
     """Load the committed expert of ``env_id`` (e.g. ``Hopper-v5``)."""
     path = Path(directory) / f"{env_id}.npz"
     if not path.exists():
         raise FileNotFoundError(f"No expert at {path}; train it with `python -m recipes.mujoco.experts --env {env_id}`")
-    return LinearExpert.load(path)
+    with np.load(path) as f:
+        kind = str(f["kind"]) if "kind" in f.files else "linear"
+    return MLPExpert.load(path) if kind == "mlp" else LinearExpert.load(path)
 
 
 def rollout_returns(env_id: str, policy, n_episodes: int, seed: int) -> np.ndarray:
@@ -146,6 +190,40 @@ def train(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> LinearE
     return export(model, venv)
 
 
+def train_sac(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> MLPExpert:
+    """Train (or resume) SB3's SAC (default hyperparameters, 10k random warm-up steps) on
+    ``env_id`` up to ``steps`` env steps; return the actor's mean action as an :class:`MLPExpert`."""
+    from stable_baselines3 import SAC
+
+    work.mkdir(parents=True, exist_ok=True)
+    ckpt, buf, log = work / f"{env_id}_sac.zip", work / f"{env_id}_sac_buffer.pkl", work / f"{env_id}.log"
+    env = gym.make(env_id)
+    if ckpt.exists():
+        model = SAC.load(str(ckpt), env=env)
+        if buf.exists():
+            model.load_replay_buffer(str(buf))
+    else:
+        model = SAC("MlpPolicy", env, learning_starts=10_000, seed=seed, verbose=0, device="cpu")
+    t0 = time.time()
+    while model.num_timesteps < steps:
+        model.learn(total_timesteps=chunk, reset_num_timesteps=False)
+        model.save(str(ckpt))
+        model.save_replay_buffer(str(buf))
+        expert = export_sac(model)
+        ret = rollout_returns(env_id, expert.act, 3, seed=10_000).mean()
+        with open(log, "a") as f:
+            f.write(f"{env_id} sac steps={model.num_timesteps} wall={time.time() - t0:.0f}s eval3={ret:.1f}\n")
+    return export_sac(model)
+
+
+def export_sac(model) -> MLPExpert:
+    """The SAC actor's ``latent_pi`` + ``mu`` layers as an :class:`MLPExpert`."""
+    actor = model.policy.actor
+    linears = [m for m in actor.latent_pi.modules() if hasattr(m, "weight")] + [actor.mu]
+    return MLPExpert([m.weight.detach().cpu().numpy().astype(np.float64) for m in linears],
+                     [m.bias.detach().cpu().numpy().astype(np.float64) for m in linears])  # fmt: skip
+
+
 def export(model, venv) -> LinearExpert:
     """The sb3 model's linear map and VecNormalize statistics as a :class:`LinearExpert`."""
     (layer,) = [m for m in model.policy.action_net.modules() if hasattr(m, "weight")]
@@ -166,13 +244,17 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=Path("runs/mujoco_experts"), help="checkpoints and logs")
     p.add_argument("--episodes", type=int, default=10, help="episodes for the measured returns")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--algo", choices=("ars", "sac"), default="ars",
+                   help="ars: a linear policy (sb3-contrib ARS); sac: an MLP actor (SB3 SAC, slower, for tasks ARS "
+                        "does not learn in the time)")
     p.add_argument("--out", type=Path, default=EXPERT_DIR)
     args = p.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
     torch.set_num_threads(1)
-    expert = train(args.env, args.steps, args.work, args.chunk, args.seed)
+    trainer = train_sac if args.algo == "sac" else train
+    expert = trainer(args.env, args.steps, args.work, args.chunk, args.seed)
     rets = rollout_returns(args.env, expert.act, args.episodes, seed=1_000)
     expert.mean_return, expert.std_return = float(rets.mean()), float(rets.std())
     expert.random_return = float(random_returns(args.env, args.episodes, seed=1_000).mean())

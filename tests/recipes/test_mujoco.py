@@ -61,6 +61,26 @@ def test_linear_expert_roundtrip_and_clip(tmp_path):
     assert back.mean_return == 1000.0 and np.abs(back.act(obs)).max() <= 1.0
 
 
+def test_mlp_expert_roundtrip_matches_torch_and_loads_by_kind(tmp_path):
+    from recipes.mujoco.experts import MLPExpert, load_expert
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(11, 16), torch.nn.ReLU(), torch.nn.Linear(16, 16), torch.nn.ReLU(),
+                              torch.nn.Linear(16, 3))  # fmt: skip
+    lin = [m for m in net if isinstance(m, torch.nn.Linear)]
+    e = MLPExpert([m.weight.detach().double().numpy() for m in lin], [m.bias.detach().double().numpy() for m in lin],
+                  mean_return=900.0, std_return=5.0, random_return=-3.0)  # fmt: skip
+    e.save(tmp_path / f"{ENV}.npz")
+    back = load_expert(ENV, tmp_path)
+    assert isinstance(back, MLPExpert) and back.mean_return == 900.0 and back.random_return == -3.0
+    obs = np.random.default_rng(2).normal(0, 1, (5, 11))
+    with torch.no_grad():
+        ref = torch.tanh(net(torch.as_tensor(obs, dtype=torch.float32))).numpy()
+    np.testing.assert_allclose(back.act(obs), ref, atol=1e-5)
+    tiny_expert(tmp_path)  # a linear expert file (no `kind`) still loads as linear
+    assert isinstance(load_expert(ENV, tmp_path), LinearExpert)
+
+
 def test_collect_splits_at_termination_and_time_limit(trajs):
     expert, _ = trajs
     for t in expert:
