@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", default="Hopper-v5")
     p.add_argument("--settings", default="noisy_expert")
-    p.add_argument("--methods", default="bc,nbcu,iswbc,oracle")
+    p.add_argument("--methods", default="bc,nbcu,iswbc,oracle,demodice,dwbc")
     p.add_argument("--seeds", default="0,1,2,3,4")
     p.add_argument("--steps", type=int, default=20_000)
     p.add_argument("--eval-every", type=int, default=5_000)
