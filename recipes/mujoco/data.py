@@ -23,6 +23,7 @@ linear ARS expert is so easy to clone that BC on a whole trajectory nearly match
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,7 +130,7 @@ def ensure_minari(
 
     import minari
 
-    from recipes.mujoco.experts import EXPERT_DIR, load_expert
+    from recipes.mujoco.experts import EXPERT_DIR, MLPExpert, load_expert
 
     root = Path(os.environ.setdefault("MINARI_DATASETS_PATH", str(Path("runs/minari").absolute())))
     root.mkdir(parents=True, exist_ok=True)
@@ -137,13 +138,25 @@ def ensure_minari(
     with open(root / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         local = set(minari.list_local_datasets())
+        expert = load_expert(env_id, expert_dir or EXPERT_DIR)
+        if eid in local:
+            # A retrained expert makes the stored rollouts stale: regenerate them (the random
+            # source does not depend on the expert).
+            stored = minari.load_dataset(eid).storage.metadata.get("ref_max_score")
+            if stored is None or not np.isclose(float(stored), expert.mean_return):
+                warnings.warn(
+                    f"{eid} was written by another expert (its ref_max_score {stored} != the expert's "
+                    f"{expert.mean_return:.1f}); regenerating it",
+                    stacklevel=2,
+                )
+                minari.delete_dataset(eid)
+                local.discard(eid)
         if eid not in local:
-            expert = load_expert(env_id, expert_dir or EXPERT_DIR)
             to_minari(
                 eid,
                 collect(env_id, expert.act, n_expert, seed=seed),
                 env_id,
-                algorithm_name="ARS (linear)",
+                algorithm_name="SAC (MLP, mean action)" if isinstance(expert, MLPExpert) else "ARS (linear)",
                 ref_min_score=expert.random_return,
                 ref_max_score=expert.mean_return,
             )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +102,28 @@ def test_minari_roundtrip(trajs, tmp_path, monkeypatch):
     for a, b in zip(trajs[0], back):
         for k in a:
             np.testing.assert_allclose(a[k], b[k], rtol=1e-6)
+
+
+def test_ensure_minari_regenerates_after_the_expert_changes(tmp_path, monkeypatch):
+    pytest.importorskip("minari")
+    import minari
+
+    from recipes.mujoco.data import ensure_minari, minari_ids
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    experts = tmp_path / "experts"
+    e = tiny_expert(experts)
+    eid, _ = ensure_minari(ENV, n_expert=2, n_random=1, expert_dir=experts)
+    assert minari.load_dataset(eid).storage.metadata["ref_max_score"] == 1000.0
+    with warnings.catch_warnings(record=True) as seen:  # unchanged expert: kept
+        warnings.simplefilter("always")
+        ensure_minari(ENV, n_expert=2, n_random=1, expert_dir=experts)
+    assert not [w for w in seen if "another expert" in str(w.message)]
+    e.mean_return = 1234.0
+    e.save(experts / f"{ENV}.npz")
+    with pytest.warns(UserWarning, match="another expert"):
+        assert ensure_minari(ENV, n_expert=2, n_random=1, expert_dir=experts) == minari_ids(ENV)
+    assert minari.load_dataset(eid).storage.metadata["ref_max_score"] == 1234.0
 
 
 def test_hdf5_roundtrip_and_old_layout(trajs, tmp_path):
