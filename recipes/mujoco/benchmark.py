@@ -10,7 +10,9 @@ run, written atomically by the run's own process), ``results.csv`` (one row per 
 ``results.md`` (mean ± std per cell), ``curves.png`` (learning curves) and
 ``weights.png`` (weight histograms: expert / clean supplementary / corrupted
 supplementary). Resumable: a run whose JSON exists is skipped, so a killed grid
-continues where it stopped and several grids may share one ``--out``.
+continues where it stopped and several grids may share one ``--out`` (a finished run
+made with other arguments, e.g. ``--steps``, stops the grid with an error instead).
+``full_replay`` has no oracle cell: no corruption is known there.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from recipes.mujoco.data import SETTINGS
 from recipes.mujoco.train import METHODS, Config
 
 COLUMNS = [
@@ -65,7 +68,15 @@ PAPER = {
         "dwbc": (3447, 5307, 3286, 1451),
         "iswbc": (4467, 8697, 3584, 4528),
     },
+    "full_replay": {
+        "nbcu": (4932, 10566, 3241, 4462),
+        "demodice": (5000, 10781, 3394, 4537),
+        "dwbc": (2951, 1485, 2567, 1572),
+        "iswbc": (4933, 10786, 3434, 4475),
+    },
 }
+#: (setting, method) cells that do not exist: full replay has no known corruption to leave out.
+NOT_APPLICABLE = {("full_replay", "oracle")}
 
 
 def paper_cell(env: str, setting: str, method: str) -> str:
@@ -89,6 +100,7 @@ def _worker(cfg_dict: dict[str, Any], path: str) -> str:
     from recipes.mujoco.train import run
 
     res = run(Config(**cfg_dict))
+    res["config"] = cfg_dict  # what a resumed grid checks its finished runs against
     tmp = Path(path + ".tmp")
     tmp.write_text(json.dumps(res))
     tmp.replace(path)  # atomic: a half-written run never counts as done
@@ -204,12 +216,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--gp-coef", type=float, default=1.0, help="ISW-BC gradient penalty (code: 1, paper: 8)")
     p.add_argument("--expert-dir", default=Config.expert_dir)
+    p.add_argument("--replay-source", default="", help="full_replay's data (default: the SAC expert's replay file)")
+    p.add_argument("--max-replay", type=int, default=Config.max_replay, help="full_replay keeps this many transitions")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each (1: in this process)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     for m in args.methods.split(","):
         if m not in METHODS:
             p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    for st in args.settings.split(","):
+        if st not in SETTINGS:
+            p.error(f"unknown setting {st!r}; choose from {', '.join(SETTINGS)}")
     (args.out / "runs").mkdir(parents=True, exist_ok=True)
     # Datasets live with the results unless the user points Minari elsewhere.
     os.environ.setdefault("MINARI_DATASETS_PATH", str((args.out / "minari").absolute()))
@@ -222,6 +239,8 @@ def main(argv: list[str] | None = None) -> None:
         lr=args.lr,
         gp_coef=args.gp_coef,
         expert_dir=args.expert_dir,
+        replay_source=args.replay_source,
+        max_replay=args.max_replay,
     )
     todo = []
     for env in args.envs.split(","):
@@ -229,9 +248,18 @@ def main(argv: list[str] | None = None) -> None:
             # Seed-major: a grid stopped half-way has every method on the first seeds.
             for seed in (int(s) for s in args.seeds.split(",")):
                 for method in args.methods.split(","):
+                    if (setting, method) in NOT_APPLICABLE:
+                        continue
                     cfg = replace(base, env=env, setting=setting, method=method, seed=seed)
-                    if not run_path(args.out, cfg).exists():
+                    path = run_path(args.out, cfg)
+                    if not path.exists():
                         todo.append(cfg)
+                        continue
+                    done = json.loads(path.read_text()).get("config", {})
+                    diff = [k for k, v in asdict(cfg).items() if k in done and k != "threads" and done[k] != v]
+                    if diff:
+                        p.error(f"{path} was run with other settings ({', '.join(f'{k}={done[k]!r}' for k in diff)}); "
+                                "use another --out for these arguments")  # fmt: skip
     print(f"{len(todo)} runs to do ({args.jobs} at a time)", flush=True)
     if todo:
         from recipes.mujoco.data import ensure_minari

@@ -14,6 +14,10 @@ expert source, ``mujoco/hopper/simple-v0`` as a random-ish source):
   trajectories whose actions are replaced by U[-1, 1] (flagged as corrupted).
 - ``expert_random``: supplementary = 10 expert + 10 random-policy trajectories
   (the random ones flagged as corrupted).
+- ``full_replay``: supplementary = the data the expert's own training produced, in order
+  (SAC's replay buffer, ``recipes.mujoco.experts.write_replay``), up to
+  ``max_replay`` transitions; nothing is flagged (no corruption is known, so there is no
+  oracle).
 
 Scarce expert data (calibration): the single expert trajectory is subsampled every
 ``subsample``-th step (GAIL's protocol; default 20 → 50 of 1000 transitions), because a
@@ -33,7 +37,7 @@ import torch
 from torch import Tensor
 
 Trajectory = dict[str, np.ndarray]
-SETTINGS = ("expert", "noisy_expert", "expert_random")
+SETTINGS = ("expert", "noisy_expert", "expert_random", "full_replay")
 KEYS = ("obs", "next_obs", "action", "reward", "terminal")
 
 
@@ -260,18 +264,28 @@ def make_setting(
     n_noisy: int = 5,
     n_random: int = 10,
     seed: int = 0,
+    replay_trajs: list[Trajectory] | None = None,
+    max_replay: int = 1_000_000,
 ) -> OfflineData:
-    """Build one of :data:`SETTINGS` from an expert source and a random source.
+    """Build one of :data:`SETTINGS` from an expert source and a random source (and, for
+    ``full_replay``, the expert's training data ``replay_trajs``).
 
     Trajectory 0 of the expert source is the expert data (every ``subsample``-th step,
-    starting at step 0); trajectories ``1 .. n_clean + n_noisy`` are supplementary.
+    starting at step 0); trajectories ``1 .. n_clean + n_noisy`` are supplementary
+    (``full_replay``: the first ``max_replay`` transitions of ``replay_trajs`` instead).
 
     Raises:
         ValueError: on an unknown setting or too few source trajectories.
     """
     if setting not in SETTINGS:
         raise ValueError(f"`setting` should be one of {SETTINGS}, got {setting!r}")
-    need = 1 + n_clean + (n_noisy if setting == "noisy_expert" else 0)
+    if setting == "full_replay":
+        if not replay_trajs:
+            raise ValueError("setting 'full_replay' needs `replay_trajs`, the expert's training data "
+                             "(recipes.mujoco.experts --algo sac writes them)")  # fmt: skip
+        if max_replay < 1:
+            raise ValueError(f"`max_replay` should be >= 1, got {max_replay}")
+    need = 1 + (0 if setting == "full_replay" else n_clean) + (n_noisy if setting == "noisy_expert" else 0)
     if len(expert_trajs) < need:
         raise ValueError(f"setting {setting!r} needs {need} expert trajectories, the source has {len(expert_trajs)}")
     if setting == "expert_random" and len(random_trajs) < n_random:
@@ -281,6 +295,14 @@ def make_setting(
     rng = np.random.default_rng(seed)
     expert = [{k: v[::subsample] for k, v in _with_flags(expert_trajs[0]).items()}]
     supp, bad = [_with_flags(t) for t in expert_trajs[1 : 1 + n_clean]], [False] * n_clean
+    if setting == "full_replay":
+        supp, left = [], max_replay
+        for t in replay_trajs or []:
+            if left <= 0:
+                break
+            supp.append(_with_flags({k: v[:left] for k, v in t.items()}))
+            left -= len(supp[-1]["reward"])
+        bad = [False] * len(supp)
     if setting == "noisy_expert":
         for t in expert_trajs[1 + n_clean : need]:
             t = _with_flags(t)

@@ -192,7 +192,11 @@ def train(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> LinearE
 
 def train_sac(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> MLPExpert:
     """Train (or resume) SB3's SAC (default hyperparameters, 10k random warm-up steps) on
-    ``env_id`` up to ``steps`` env steps; return the actor's mean action as an :class:`MLPExpert`."""
+    ``env_id`` up to ``steps`` env steps; return the actor's mean action as an :class:`MLPExpert`.
+
+    Also writes ``work/<env>_replay.hdf5``: every transition of the training run in order,
+    the data of the ``full_replay`` setting.
+    """
     from stable_baselines3 import SAC
 
     work.mkdir(parents=True, exist_ok=True)
@@ -213,7 +217,54 @@ def train_sac(env_id: str, steps: int, work: Path, chunk: int, seed: int) -> MLP
         ret = rollout_returns(env_id, expert.act, 3, seed=10_000).mean()
         with open(log, "a") as f:
             f.write(f"{env_id} sac steps={model.num_timesteps} wall={time.time() - t0:.0f}s eval3={ret:.1f}\n")
+    write_replay(model.replay_buffer, work / f"{env_id}_replay.hdf5")
     return export_sac(model)
+
+
+def sb3_replay_trajectories(buffer, max_transitions: int | None = None) -> list[dict[str, np.ndarray]]:
+    """The transitions of an SB3 ``ReplayBuffer`` in the order they were collected (the
+    "full replay" data: everything SAC saw, its random warm-up included), split into
+    trajectories at ``done``; ``terminal`` is ``done`` without the time-limit truncations.
+
+    Raises:
+        ValueError: on a buffer that has wrapped around (its order is lost) or holds
+            several environments.
+    """
+    if buffer.full:
+        raise ValueError("the replay buffer has wrapped around, its first transitions are lost; "
+                         "train with a buffer_size of at least the number of steps")  # fmt: skip
+    if buffer.n_envs != 1:
+        raise ValueError(f"expected a single-environment replay buffer, got n_envs={buffer.n_envs}")
+    n = buffer.pos if max_transitions is None else min(buffer.pos, max_transitions)
+    if buffer.next_observations is None:  # optimize_memory_usage: next obs is the next row
+        raise ValueError("replay buffers with optimize_memory_usage=True are not supported")
+    cols = {
+        "obs": buffer.observations[:n, 0],
+        "next_obs": buffer.next_observations[:n, 0],
+        "action": buffer.actions[:n, 0],
+        "reward": buffer.rewards[:n, 0],
+    }
+    done = buffer.dones[:n, 0].astype(bool)
+    terminal = done & ~buffer.timeouts[:n, 0].astype(bool)
+    ends = np.flatnonzero(done).tolist()
+    if not ends or ends[-1] != n - 1:
+        ends.append(n - 1)  # the unfinished last episode
+    out, start = [], 0
+    for e in ends:
+        t = {k: np.asarray(v[start : e + 1], np.float32) for k, v in cols.items()}
+        t["terminal"] = terminal[start : e + 1]
+        out.append(t)
+        start = e + 1
+    return out
+
+
+def write_replay(buffer, path: Path, max_transitions: int | None = None) -> None:
+    """Write :func:`sb3_replay_trajectories` as a D4RL-style HDF5 file (atomically)."""
+    from recipes.mujoco.data import to_hdf5
+
+    tmp = path.with_suffix(".tmp.hdf5")
+    to_hdf5(tmp, sb3_replay_trajectories(buffer, max_transitions))
+    tmp.replace(path)
 
 
 def export_sac(model) -> MLPExpert:

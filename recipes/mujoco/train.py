@@ -67,6 +67,10 @@ class Config:
             and ``X_random.hdf5`` in D4RL layout.
         expert_source: Minari dataset ID of the expert trajectories (default: ours).
         random_source: Minari dataset ID of the random trajectories (default: ours).
+        replay_source: ``full_replay``'s data: a D4RL-style ``.hdf5`` file or a Minari
+            dataset ID (default ``runs/mujoco_experts/<env>_replay.hdf5``, written by
+            ``python -m recipes.mujoco.experts --algo sac``; with ``data=X``: ``X_replay.hdf5``).
+        max_replay: ``full_replay`` keeps the first this many transitions.
         expert_dir: folder of the expert ``.npz`` files (normalised score anchors).
         threads: torch threads of this process.
     """
@@ -86,6 +90,8 @@ class Config:
     data: str = "minari"
     expert_source: str = ""
     random_source: str = ""
+    replay_source: str = ""
+    max_replay: int = 1_000_000
     expert_dir: str = str(EXPERT_DIR)
     threads: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
@@ -100,7 +106,26 @@ def load_data(cfg: Config) -> OfflineData:
         expert, rand = load_minari(eid), load_minari(rid)
     else:
         expert, rand = load_hdf5(f"{cfg.data}_expert.hdf5"), load_hdf5(f"{cfg.data}_random.hdf5")
-    return make_setting(cfg.setting, expert, rand, subsample=cfg.subsample, seed=cfg.seed)
+    replay = load_replay(cfg) if cfg.setting == "full_replay" else None
+    return make_setting(cfg.setting, expert, rand, subsample=cfg.subsample, seed=cfg.seed, replay_trajs=replay,
+                        max_replay=cfg.max_replay)  # fmt: skip
+
+
+def load_replay(cfg: Config) -> list:
+    """``full_replay``'s trajectories from ``cfg.replay_source`` (see :class:`Config`)."""
+    src = cfg.replay_source or (
+        f"{cfg.data}_replay.hdf5" if cfg.data != "minari" else f"runs/mujoco_experts/{cfg.env}_replay.hdf5"
+    )
+    if src.endswith((".hdf5", ".h5")):
+        if not Path(src).exists():
+            raise FileNotFoundError(
+                f"full_replay needs the expert's training data at {src}; write it with "
+                f"`python -m recipes.mujoco.experts --env {cfg.env} --algo sac --steps N` (it saves the SAC "
+                "replay buffer there), or point Config.replay_source / --replay-source at a D4RL-style file "
+                "or a Minari dataset ID"
+            )
+        return load_hdf5(src)
+    return load_minari(src)
 
 
 def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, list[L.Callback]]:
@@ -113,6 +138,9 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
     if cfg.method == "bc":
         train_set = TensorDictDataset(data.expert)
     elif cfg.method == "oracle":
+        if not bool(data.is_corrupted.any()):
+            raise ValueError(f"the oracle needs known corruption to leave out; setting {cfg.setting!r} has none "
+                             "(its oracle would be NBCU)")  # fmt: skip
         train_set = TensorDictDataset(data.oracle_expert())
     else:
         train_set = make_union(data.expert, data.supplementary, is_corrupted=data.is_corrupted)

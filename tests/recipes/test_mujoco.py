@@ -170,6 +170,58 @@ def test_settings_counts_flags_and_errors(trajs):
         make_setting("noisy_expert", expert[:5], rand)
 
 
+def test_sb3_replay_buffer_becomes_full_replay_trajectories_in_order(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+
+    from recipes.mujoco.experts import sb3_replay_trajectories, write_replay
+
+    env = gym.make(ENV, max_episode_steps=25)  # short episodes: several time-limit cuts
+    model = SAC("MlpPolicy", env, learning_starts=200, buffer_size=500, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [8]})  # fmt: skip
+    model.learn(total_timesteps=120)  # all random warm-up: no gradient step, fast
+    trajs = sb3_replay_trajectories(model.replay_buffer)
+    assert sum(len(t["reward"]) for t in trajs) == 120
+    buf = model.replay_buffer
+    np.testing.assert_allclose(np.concatenate([t["obs"] for t in trajs]), buf.observations[:120, 0])  # order kept
+    for t in trajs[:-1]:  # finished episodes: ended by a fall (terminal) or by the limit (not terminal)
+        assert len(t["reward"]) <= 25 and not t["terminal"][:-1].any()
+        assert t["terminal"][-1] or len(t["reward"]) == 25
+        np.testing.assert_allclose(t["obs"][1:], t["next_obs"][:-1])
+    assert any(len(t["reward"]) == 25 and not t["terminal"][-1] for t in trajs[:-1])  # timeouts are not terminals
+    assert sum(len(t["reward"]) for t in sb3_replay_trajectories(buf, max_transitions=50)) == 50
+    write_replay(buf, tmp_path / "r.hdf5")
+    back = load_hdf5(tmp_path / "r.hdf5")
+    assert [len(t["reward"]) for t in back] == [len(t["reward"]) for t in trajs]
+    buf.full = True
+    with pytest.raises(ValueError, match="wrapped around"):
+        sb3_replay_trajectories(buf)
+
+
+def test_full_replay_setting_has_no_oracle_and_a_clear_missing_file_error(trajs, tmp_path):
+    from recipes.mujoco.train import load_data
+
+    expert, rand = trajs
+    d = make_setting("full_replay", expert, rand, replay_trajs=rand + expert[5:], max_replay=60)
+    assert len(d.supplementary["obs"]) == 60 and not d.is_corrupted.any()
+    torch.testing.assert_close(d.supplementary["action"][:10], torch.as_tensor(rand[0]["action"][:10]))
+    assert int(d.supplementary["is_init"].sum()) >= 2
+    with pytest.raises(ValueError, match="oracle needs known corruption"):
+        build(Config(setting="full_replay", method="oracle"), d)
+    build(Config(setting="full_replay", method="iswbc"), d)
+    with pytest.raises(ValueError, match="needs `replay_trajs`"):
+        make_setting("full_replay", expert, rand)
+    to_hdf5(tmp_path / "x_expert.hdf5", expert)
+    to_hdf5(tmp_path / "x_random.hdf5", rand)
+    with pytest.raises(FileNotFoundError, match="--algo sac"):
+        load_data(Config(setting="full_replay", data=str(tmp_path / "x")))
+    to_hdf5(tmp_path / "x_replay.hdf5", rand)
+    assert len(load_data(Config(setting="full_replay", data=str(tmp_path / "x"))).supplementary["obs"]) == sum(
+        len(t["reward"]) for t in rand
+    )
+
+
 def test_log_prob_matches_torch_distributions():
     from torch.distributions import Normal, TransformedDistribution
     from torch.distributions.transforms import TanhTransform
@@ -249,3 +301,6 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
         assert (tmp_path / "out" / f).stat().st_size > 0
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert again.returncode == 0 and "0 runs to do" in again.stdout
+    other = [a if a != "60" else "70" for a in cmd]  # other --steps into the same --out: refused
+    res = subprocess.run(other, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode != 0 and "was run with other settings (steps=60)" in res.stderr
