@@ -274,9 +274,9 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
         "--seeds",
         "0",
         "--steps",
-        "60",
+        "200",
         "--eval-every",
-        "30",
+        "100",
         "--eval-episodes",
         "2",
         "--final-evals",
@@ -296,11 +296,11 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
     assert sorted(r["method"] for r in rows) == ["bc", "iswbc"]
     for col in ("env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s", "train_steps_per_s"):
         assert all(r[col] != "" for r in rows), col
-    assert rows[0]["steps"] == "60"
+    assert rows[0]["steps"] == "200"
     for f in ("results.md", "curves.png", "weights.png"):
         assert (tmp_path / "out" / f).stat().st_size > 0
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert again.returncode == 0 and "0 runs to do" in again.stdout
-    other = [a if a != "60" else "70" for a in cmd]  # other --steps into the same --out: refused
+    other = [a if a != "200" else "300" for a in cmd]  # other --steps into the same --out: refused
     res = subprocess.run(other, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
-    assert res.returncode != 0 and "was run with other settings (steps=60)" in res.stderr
+    assert res.returncode != 0 and "was run with other settings (steps=200)" in res.stderr
