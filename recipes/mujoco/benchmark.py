@@ -151,6 +151,32 @@ def table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def paper_layout(results: list[dict[str, Any]]) -> str:
+    """Markdown in the paper's layout: one row per (setting, steps, method), one column per
+    environment, each cell ``ours: normalised % ± std (mean return) | paper: normalised %``."""
+    cells: dict[tuple, list[dict]] = defaultdict(list)
+    for r in results:
+        cells[(r["setting"], r["steps"], r["method"], r["env"])].append(r)
+    envs = sorted({r["env"] for r in results})
+    rows = sorted({k[:3] for k in cells}, key=lambda k: (k[0], k[1], METHODS.index(k[2])))
+    head = " | ".join(f"{e} (ours) | {e} (paper)" for e in envs)
+    lines = [f"| setting | steps | method | {head} |", "|---|---|---|" + "---|---|" * len(envs)]
+    for setting, steps, method in rows:
+        out = []
+        for e in envs:
+            rs = cells.get((setting, steps, method, e), [])
+            if rs:
+                ns = 100 * np.array([r["normalized_score"] for r in rs])
+                ret = np.mean([r["return"] for r in rs])
+                out.append(f"{ns.mean():.0f} ± {ns.std():.0f}% ({ret:.0f}, n={len(rs)})")
+            else:
+                out.append("–")
+            paper = paper_cell(e, setting, method)
+            out.append(paper.split("(")[-1].rstrip(")") if paper else "–")
+        lines.append(f"| {setting} | {steps} | {method} | " + " | ".join(out) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plots(out: Path, results: list[dict[str, Any]]) -> None:
     import matplotlib
 
@@ -196,6 +222,9 @@ def report(out: Path) -> str:
     results = load_results(out)
     write_csv(out, results)
     md = table(results)
+    if results:
+        md += "\nIn the paper's layout (normalised with our expert and random returns; the paper's with its own):\n\n"
+        md += paper_layout(results)
     (out / "results.md").write_text(md)
     if results:
         plots(out, results)

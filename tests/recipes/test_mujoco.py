@@ -299,6 +299,8 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
     assert rows[0]["steps"] == "200"
     for f in ("results.md", "curves.png", "weights.png"):
         assert (tmp_path / "out" / f).stat().st_size > 0
+    md = (tmp_path / "out" / "results.md").read_text()
+    assert "| Hopper-v5 (ours) | Hopper-v5 (paper) |" in md and "| noisy_expert | 200 | iswbc |" in md
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert again.returncode == 0 and "0 runs to do" in again.stdout
     other = [a if a != "200" else "300" for a in cmd]  # other --steps into the same --out: refused
