@@ -202,16 +202,22 @@ def plots(out: Path, results: list[dict[str, Any]]) -> None:
     fig.tight_layout()
     fig.savefig(out / "curves.png", dpi=100)
     plt.close(fig)
-    weighted = [r for r in results if "weights" in r]
+    # One panel per (env, setting): ISW-BC's lowest seed (another weighting method where
+    # ISW-BC did not run).
+    first: dict[tuple, dict] = {}
+    for r in sorted(results, key=lambda r: (r["method"] != "iswbc", r["seed"])):
+        if "weights" in r:
+            first.setdefault((r["env"], r["setting"]), r)
+    weighted = [first[k] for k in sorted(first)]
     if not weighted:
         return
-    fig, axes = plt.subplots(1, len(weighted[:6]), figsize=(4 * len(weighted[:6]), 3), squeeze=False)
-    for ax, r in zip(axes[0], weighted[:6]):
+    fig, axes = plt.subplots(1, len(weighted), figsize=(4 * len(weighted), 3), squeeze=False)
+    for ax, r in zip(axes[0], weighted):
         for part in ("expert", "clean", "corrupted"):
             w = np.asarray(r["weights"][part])
             if len(w):
                 ax.hist(np.log10(np.maximum(w, 1e-6)), bins=40, alpha=0.5, density=True, label=part)
-        ax.set(title=f"{r['method']} {r['setting']} s{r['seed']}", xlabel="log10 weight")
+        ax.set(title=f"{r['env']} {r['setting']}\n{r['method']} s{r['seed']}", xlabel="log10 weight")
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "weights.png", dpi=100)
