@@ -12,7 +12,7 @@ run, written atomically by the run's own process), ``results.csv`` (one row per 
 supplementary). Resumable: a run whose JSON exists is skipped, so a killed grid
 continues where it stopped and several grids may share one ``--out`` (a finished run
 made with other arguments, e.g. ``--steps``, stops the grid with an error instead).
-``full_replay`` has no oracle cell: no corruption is known there.
+``full_replay`` and ``expert`` have no oracle cell: no corruption is known there.
 """
 
 from __future__ import annotations
@@ -75,20 +75,27 @@ PAPER = {
         "iswbc": (4933, 10786, 3434, 4475),
     },
 }
-#: (setting, method) cells that do not exist: full replay has no known corruption to leave out.
-NOT_APPLICABLE = {("full_replay", "oracle")}
+#: (setting, method) cells that do not exist: the oracle needs known corruption to leave
+#: out, and full replay and expert data have none.
+NOT_APPLICABLE = {("full_replay", "oracle"), ("expert", "oracle")}
+
+
+def paper_score(env: str, setting: str, method: str) -> tuple[int, float] | None:
+    """The paper's ``(return, normalised %)``, or None where it has no such cell."""
+    envs = ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
+    if env not in envs or setting not in PAPER:
+        return None
+    ret = _BC[env] if method == "bc" else PAPER[setting].get(method, (None,) * 4)[envs.index(env)]
+    if ret is None:
+        return None
+    lo, hi = PAPER_ANCHORS[env]
+    return ret, 100 * (ret - lo) / (hi - lo)
 
 
 def paper_cell(env: str, setting: str, method: str) -> str:
     """``return (normalised %)`` from the paper, or '' where it has no such cell."""
-    envs = ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
-    if env not in envs or setting not in PAPER:
-        return ""
-    ret = _BC[env] if method == "bc" else PAPER[setting].get(method, (None,) * 4)[envs.index(env)]
-    if ret is None:
-        return ""
-    lo, hi = PAPER_ANCHORS[env]
-    return f"{ret} ({100 * (ret - lo) / (hi - lo):.0f}%)"
+    score = paper_score(env, setting, method)
+    return f"{score[0]} ({score[1]:.0f}%)" if score else ""
 
 
 def run_path(out: Path, cfg: Config) -> Path:
@@ -171,8 +178,8 @@ def paper_layout(results: list[dict[str, Any]]) -> str:
                 out.append(f"{ns.mean():.0f} ± {ns.std():.0f}% ({ret:.0f}, n={len(rs)})")
             else:
                 out.append("–")
-            paper = paper_cell(e, setting, method)
-            out.append(paper.split("(")[-1].rstrip(")") if paper else "–")
+            paper = paper_score(e, setting, method)
+            out.append(f"{paper[1]:.0f}%" if paper else "–")
         lines.append(f"| {setting} | {steps} | {method} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
 

@@ -211,21 +211,29 @@ def load_hdf5(path: str | Path) -> list[Trajectory]:
         term = np.asarray(f["terminals"], bool).reshape(-1)
         tout = np.asarray(f["timeouts"], bool).reshape(-1) if "timeouts" in f else np.zeros_like(term)
         nxt = np.asarray(f["next_observations"], np.float32) if "next_observations" in f else None
-    ends = np.flatnonzero(term | tout).tolist()
-    if not ends or ends[-1] != len(obs) - 1:
-        ends.append(len(obs) - 1)
-    out, start = [], 0
-    for e in ends:
-        s = slice(start, e + 1)
-        t = {"obs": obs[s], "action": act[s], "reward": rew[s], "terminal": term[s]}
-        if nxt is not None:
-            t["next_obs"] = nxt[s]
-        else:
-            t["next_obs"] = np.concatenate([t["obs"][1:], t["obs"][-1:]])
-            if not t["terminal"][-1]:
-                t = {k: v[:-1] for k, v in t.items()}
+    cols = {"obs": obs, "action": act, "reward": rew, "terminal": term}
+    if nxt is not None:
+        return split_episodes(cols | {"next_obs": nxt}, term | tout)
+    out = []
+    for t in split_episodes(cols, term | tout):
+        t["next_obs"] = np.concatenate([t["obs"][1:], t["obs"][-1:]])
+        if not t["terminal"][-1]:
+            t = {k: v[:-1] for k, v in t.items()}
         if len(t["reward"]):
             out.append(t)
+    return out
+
+
+def split_episodes(columns: dict[str, np.ndarray], done: np.ndarray) -> list[Trajectory]:
+    """Cut flat, equally long ``columns`` into trajectories after every ``done`` row; rows
+    after the last ``done`` form a last, unfinished trajectory."""
+    ends = np.flatnonzero(done).tolist()
+    n = len(done)
+    if n and (not ends or ends[-1] != n - 1):
+        ends.append(n - 1)
+    out, start = [], 0
+    for e in ends:
+        out.append({k: v[start : e + 1] for k, v in columns.items()})
         start = e + 1
     return out
 
@@ -294,7 +302,6 @@ def make_setting(
         raise ValueError(f"`subsample` should be >= 1, got {subsample}")
     rng = np.random.default_rng(seed)
     expert = [{k: v[::subsample] for k, v in _with_flags(expert_trajs[0]).items()}]
-    supp, bad = [_with_flags(t) for t in expert_trajs[1 : 1 + n_clean]], [False] * n_clean
     if setting == "full_replay":
         supp, left = [], max_replay
         for t in replay_trajs or []:
@@ -303,6 +310,8 @@ def make_setting(
             supp.append(_with_flags({k: v[:left] for k, v in t.items()}))
             left -= len(supp[-1]["reward"])
         bad = [False] * len(supp)
+    else:
+        supp, bad = [_with_flags(t) for t in expert_trajs[1 : 1 + n_clean]], [False] * n_clean
     if setting == "noisy_expert":
         for t in expert_trajs[1 + n_clean : need]:
             t = _with_flags(t)

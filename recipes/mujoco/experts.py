@@ -230,40 +230,34 @@ def sb3_replay_trajectories(buffer, max_transitions: int | None = None) -> list[
         ValueError: on a buffer that has wrapped around (its order is lost) or holds
             several environments.
     """
+    from recipes.mujoco.data import split_episodes
+
     if buffer.full:
         raise ValueError("the replay buffer has wrapped around, its first transitions are lost; "
                          "train with a buffer_size of at least the number of steps")  # fmt: skip
     if buffer.n_envs != 1:
         raise ValueError(f"expected a single-environment replay buffer, got n_envs={buffer.n_envs}")
-    n = buffer.pos if max_transitions is None else min(buffer.pos, max_transitions)
     if buffer.next_observations is None:  # optimize_memory_usage: next obs is the next row
         raise ValueError("replay buffers with optimize_memory_usage=True are not supported")
+    n = buffer.pos if max_transitions is None else min(buffer.pos, max_transitions)
+    done = buffer.dones[:n, 0].astype(bool)
     cols = {
         "obs": buffer.observations[:n, 0],
         "next_obs": buffer.next_observations[:n, 0],
         "action": buffer.actions[:n, 0],
         "reward": buffer.rewards[:n, 0],
     }
-    done = buffer.dones[:n, 0].astype(bool)
-    terminal = done & ~buffer.timeouts[:n, 0].astype(bool)
-    ends = np.flatnonzero(done).tolist()
-    if not ends or ends[-1] != n - 1:
-        ends.append(n - 1)  # the unfinished last episode
-    out, start = [], 0
-    for e in ends:
-        t = {k: np.asarray(v[start : e + 1], np.float32) for k, v in cols.items()}
-        t["terminal"] = terminal[start : e + 1]
-        out.append(t)
-        start = e + 1
-    return out
+    cols = {k: np.asarray(v, np.float32) for k, v in cols.items()}
+    cols["terminal"] = done & ~buffer.timeouts[:n, 0].astype(bool)
+    return split_episodes(cols, done)
 
 
-def write_replay(buffer, path: Path, max_transitions: int | None = None) -> None:
+def write_replay(buffer, path: Path) -> None:
     """Write :func:`sb3_replay_trajectories` as a D4RL-style HDF5 file (atomically)."""
     from recipes.mujoco.data import to_hdf5
 
     tmp = path.with_suffix(".tmp.hdf5")
-    to_hdf5(tmp, sb3_replay_trajectories(buffer, max_transitions))
+    to_hdf5(tmp, sb3_replay_trajectories(buffer))
     tmp.replace(path)
 
 
