@@ -64,6 +64,26 @@ def reference_scores(data_dir: str, game: str) -> tuple[float | None, float | No
     return s.get("random", {}).get("mean"), s.get("ckpt49", {}).get("mean")
 
 
+# Arguments that change a run's result; a resumed grid must have been made with the same.
+SCALE_COLUMNS = {"steps": "steps", "batch_size": "batch_size", "first": "first",
+                 "eval_max_steps": "eval_max_steps", "eval_episodes": "episodes"}  # fmt: skip
+
+
+def check_resumable(rows: list[dict], scale: dict, path: str) -> None:
+    """Refuse to mix runs of another scale into ``path``: finished rows are skipped on resume, so
+    a row made with other ``--steps`` (etc.) would silently stand in the new table."""
+    for r in rows:
+        for arg, col in SCALE_COLUMNS.items():
+            if col not in r:  # rows written before the column existed
+                continue
+            want = "" if scale[arg] is None else str(scale[arg])
+            if r[col] != want:
+                raise SystemExit(
+                    f"{path} holds {r['game']}/{r['setting']}/{r['method']}/seed {r['seed']} with {col}={r[col]!r}, "
+                    f"but this grid asks for {arg}={want!r}: pass the same arguments, or another --out"
+                )
+
+
 def summarise(rows: list[dict], data_dir: str) -> str:
     """Markdown table: mean ± std over seeds of the raw score, and the normalised average."""
     games = sorted({r["game"] for r in rows})
@@ -142,6 +162,7 @@ def main(argv: list[str] | None = None) -> None:
     path = os.path.join(args.out, "results.csv")
     rows = _read_rows(path)
     done = {tuple(str(r[k]) for k in KEY) for r in rows}
+    check_resumable(rows, scale, path)
     base = Config(accelerator=args.accelerator, num_workers=args.num_workers, progress_bar=args.progress_bar, **scale)
     for game in args.games.split(","):
         for setting in args.settings.split(","):

@@ -214,7 +214,8 @@ def run(cfg: Config) -> dict:
     scores = evaluate(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed)
     row = {
         "game": cfg.game, "setting": cfg.setting, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
-        "batch_size": cfg.batch_size, "score": float(np.mean(scores)), "episodes": len(scores),
+        "batch_size": cfg.batch_size, "first": "" if cfg.first is None else cfg.first,
+        "eval_max_steps": cfg.eval_max_steps, "score": float(np.mean(scores)), "episodes": len(scores),
         "train_s": round(train_s, 2), "steps_per_s": round(cfg.steps / train_s, 3),
     }  # fmt: skip
     if cb is not None and hasattr(cb, "weight_metrics"):

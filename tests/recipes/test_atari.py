@@ -226,6 +226,10 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
     mtime = os.path.getmtime(out / "results.csv")
     benchmark.main(args)
     assert os.path.getmtime(out / "results.csv") == mtime
+    # Resuming with another budget would mix scales in one table: refused, nothing written.
+    with pytest.raises(SystemExit, match="steps='2'.*steps='3'"):
+        benchmark.main([*args, "--steps", "3"])
+    assert os.path.getmtime(out / "results.csv") == mtime
 
 
 def test_generate_writes_replay_checkpoints_and_resumes(tmp_path):
