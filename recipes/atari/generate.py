@@ -5,8 +5,11 @@ checkpoints are made by policies that need no training:
 
 - checkpoint 49 (the expert): at every step, for each action of the minimal set, restore
   the cloned emulator state, play that action then ``depth - 1`` random actions, score the
-  reward gathered minus ``life_penalty`` per lost life; play the best action (ties broken
-  at random);
+  reward gathered minus ``life_penalty`` per lost life; play the best action. Ties go to
+  the previous action when it is among the best, else to the lowest index (:func:`pick`):
+  many actions are equivalent at most steps (in MsPacman UP and UPRIGHT both move up a
+  corridor), and breaking those ties at random made the labels unpredictable from the
+  frames: BC's cross-entropy stayed at ln 9 and its accuracy at chance on such data;
 - checkpoints 45..48 (stand-ins for the earlier replay buffers): the same search made
   weaker by a shallower depth and ε-greedy random actions.
 
@@ -51,7 +54,18 @@ SOURCES = (
 )
 
 
-def _search(env, depth: int, rng: np.random.Generator, life_penalty: float, frame_skip: int = 4) -> int:
+def pick(values: np.ndarray, previous: int | None) -> int:
+    """The best action of ``values``; ties go to ``previous`` if it is among the best, else to
+    the lowest index (deterministic, so that a policy can learn the choice from the frames)."""
+    best = np.flatnonzero(values == values.max())
+    if previous is not None and previous in best:
+        return int(previous)
+    return int(best[0])
+
+
+def _search(
+    env, depth: int, rng: np.random.Generator, life_penalty: float, previous: int | None = None, frame_skip: int = 4
+) -> int:
     """Index of the best action by one random rollout per action from the current state."""
     base = env.unwrapped
     ale, actions = base.ale, base._action_set
@@ -69,8 +83,7 @@ def _search(env, depth: int, rng: np.random.Generator, life_penalty: float, fram
                 break
         values[a] = total - life_penalty * (lives0 - ale.lives())
     ale.restoreState(state)
-    best = np.flatnonzero(values == values.max())
-    return int(rng.choice(best))
+    return pick(values, previous)
 
 
 def generate_source(game: str, source: Source, transitions: int, *, seed: int = 0, life_penalty: float = 100.0) -> dict:
@@ -79,12 +92,12 @@ def generate_source(game: str, source: Source, transitions: int, *, seed: int = 
     rng = np.random.default_rng([seed, source.ckpt])
     frame, _ = env.reset(seed=seed)
     obs, act, rew, term, scores = [], [], [], [], []
-    total = 0.0
+    total, a = 0.0, None
     for _ in range(transitions):
         if rng.random() < source.epsilon:
             a = int(rng.integers(env.action_space.n))
         else:
-            a = _search(env, source.depth, rng, life_penalty)
+            a = _search(env, source.depth, rng, life_penalty, previous=a)
         nxt, r, terminated, truncated, _ = env.step(a)
         obs.append(frame)
         act.append(a)
@@ -96,6 +109,7 @@ def generate_source(game: str, source: Source, transitions: int, *, seed: int = 
             scores.append(total)
             total = 0.0
             frame, _ = env.reset()
+            a = None
     env.close()
     # An unfinished last episode is stored but not scored.
     return {

@@ -249,3 +249,13 @@ def test_generate_writes_replay_checkpoints_and_resumes(tmp_path):
     mtime = os.path.getmtime(game / "$store$_observation_ckpt.49.gz")
     generate.main(args)  # every checkpoint is there: nothing is regenerated
     assert os.path.getmtime(game / "$store$_observation_ckpt.49.gz") == mtime
+
+
+def test_search_expert_breaks_ties_deterministically():
+    from recipes.atari.generate import pick
+
+    v = np.array([1.0, 3.0, 3.0, 0.0, 3.0])
+    assert pick(v, previous=None) == 1  # lowest index among the best
+    assert pick(v, previous=4) == 4  # the previous action, when it is among the best
+    assert pick(v, previous=0) == 1  # not among the best: lowest index
+    assert pick(np.zeros(4), previous=2) == 2  # all equal: keep going
