@@ -26,7 +26,8 @@ import numpy as np
 
 from recipes.atari.train import METHODS, Config, run
 
-SMALL = dict(steps=2000, batch_size=32, first=None, eval_episodes=5, eval_max_steps=2000)  # ≈ 17 min on 2 cores
+# MsPacman, bc,nbcu,iswbc, both settings: ≈ 17 min of one core.
+SMALL = dict(steps=2000, batch_size=32, first=None, eval_episodes=5, eval_max_steps=2000)
 PAPER = dict(steps=200_000, batch_size=256, first=100_000, eval_episodes=10, eval_max_steps=27_000)  # Appendix H.1.2
 KEY = ("game", "setting", "method", "seed")
 # The paper's Table 3 (raw scores), for the README's side-by-side table.
