@@ -145,6 +145,29 @@ def rollout_returns(env_id: str, policy, n_episodes: int, seed: int) -> np.ndarr
     return np.asarray(out)
 
 
+def action_scale_probe(env_id: str, policy, scales: list[float], n_episodes: int, seed: int) -> list[dict[str, float]]:
+    """Play ``scale * policy(obs)`` for each scale: mean/std return, mean episode length and
+    control cost per step (``-info["reward_ctrl"]``) over ``n_episodes`` episodes seeded
+    ``seed + i``. It tells whether an expert acts harder than its task rewards: on Ant-v5
+    the committed SAC expert scores more with its actions shrunk (README, "Experts")."""
+    rows = []
+    for scale in scales:
+        rets, lens, ctrl = [], [], []
+        env = gym.make(env_id)
+        for i in range(n_episodes):
+            obs, _ = env.reset(seed=seed + i)
+            total, cost, n, done = 0.0, 0.0, 0, False
+            while not done:
+                obs, r, term, trunc, info = env.step(scale * policy(obs))
+                total, cost, n, done = total + float(r), cost - float(info.get("reward_ctrl", 0.0)), n + 1, term or trunc
+            rets.append(total), lens.append(n), ctrl.append(cost / n)
+        env.close()
+        rows.append({"scale": scale, "return": float(np.mean(rets)), "return_std": float(np.std(rets)),
+                     "length": float(np.mean(lens)), "min_length": float(min(lens)),
+                     "ctrl_cost_per_step": float(np.mean(ctrl))})  # fmt: skip
+    return rows
+
+
 def random_returns(env_id: str, n_episodes: int, seed: int) -> np.ndarray:
     """Returns of the uniform-random policy on [-1, 1]^d (all four tasks have this action box)."""
     rng = np.random.default_rng(seed)
@@ -293,7 +316,21 @@ def main() -> None:
                    help="ars: a linear policy (sb3-contrib ARS); sac: an MLP actor (SB3 SAC, slower, for tasks ARS "
                         "does not learn in the time)")
     p.add_argument("--out", type=Path, default=EXPERT_DIR)
+    p.add_argument("--probe-action-scales", metavar="S1,S2,...",
+                   help="train nothing: play the committed expert with its actions multiplied by each scale "
+                        "(--episodes episodes, the benchmark's evaluation seeds 2021..) and print a table")  # fmt: skip
     args = p.parse_args()
+    if args.probe_action_scales:
+        try:
+            scales = [float(s) for s in args.probe_action_scales.split(",")]
+        except ValueError:
+            p.error(f"--probe-action-scales takes numbers separated by commas, got {args.probe_action_scales!r}")
+        expert = load_expert(args.env, args.out)
+        print("| scale | return | episode length (min) | control cost / step |\n|---|---|---|---|")
+        for r in action_scale_probe(args.env, expert.act, scales, args.episodes, seed=2021):
+            print(f"| {r['scale']:g} | {r['return']:.0f} ± {r['return_std']:.0f} | {r['length']:.0f} "
+                  f"({r['min_length']:.0f}) | {r['ctrl_cost_per_step']:.2f} |", flush=True)  # fmt: skip
+        return
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 

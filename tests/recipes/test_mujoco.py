@@ -62,6 +62,16 @@ def test_linear_expert_roundtrip_and_clip(tmp_path):
     assert back.mean_return == 1000.0 and np.abs(back.act(obs)).max() <= 1.0
 
 
+def test_action_scale_probe_matches_rollouts_and_zero_actions_cost_nothing(tmp_path):
+    from recipes.mujoco.experts import action_scale_probe, rollout_returns
+
+    e = tiny_expert(tmp_path)
+    full, none = action_scale_probe(ENV, e.act, [1.0, 0.0], n_episodes=2, seed=7)
+    assert full["return"] == pytest.approx(rollout_returns(ENV, e.act, 2, seed=7).mean())
+    assert full["ctrl_cost_per_step"] > 0 and none["ctrl_cost_per_step"] == 0.0
+    assert none["min_length"] <= none["length"]
+
+
 def test_mlp_expert_roundtrip_matches_torch_and_loads_by_kind(tmp_path):
     from recipes.mujoco.experts import MLPExpert, load_expert
 
