@@ -329,7 +329,7 @@ def main() -> None:
         print("| scale | return | episode length (min) | control cost / step |\n|---|---|---|---|")
         for r in action_scale_probe(args.env, expert.act, scales, args.episodes, seed=2021):
             print(f"| {r['scale']:g} | {r['return']:.0f} ± {r['return_std']:.0f} | {r['length']:.0f} "
-                  f"({r['min_length']:.0f}) | {r['ctrl_cost_per_step']:.2f} |", flush=True)  # fmt: skip
+                  f"({r['min_length']:.0f}) | {r['ctrl_cost_per_step']:.3g} |", flush=True)  # fmt: skip
         return
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
