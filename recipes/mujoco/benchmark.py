@@ -49,6 +49,8 @@ COLUMNS = [
     "weights_mean_clean",
     "weights_mean_corrupted",
     "weights_auc_clean_vs_corrupted",
+    "eval_action_sq",
+    "eval_length",
 ]
 
 #: The paper's raw returns (Table 2: noisy expert; Table 5: expert & random; BC is the

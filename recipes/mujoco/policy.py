@@ -130,21 +130,28 @@ class PolicyModule(L.LightningModule):
         return self.policy.act(x).cpu().numpy()
 
 
-def evaluate(env_id: str, act, n_episodes: int, seed: int) -> np.ndarray:
+def evaluate(env_id: str, act, n_episodes: int, seed: int, stats: dict[str, float] | None = None) -> np.ndarray:
     """Returns of ``act([n, d] raw states) -> [n, a]`` over ``n_episodes`` episodes run side by
-    side (one batched forward per step), episode ``i`` reset with ``seed + i``."""
+    side (one batched forward per step), episode ``i`` reset with ``seed + i``.
+
+    If ``stats`` is a dict, it receives ``action_sq`` (the mean over all steps of ``|a|²``, the
+    size of the actions the policy plays) and ``length`` (the mean episode length)."""
     envs = [gym.make(env_id) for _ in range(n_episodes)]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
     total, live = np.zeros(n_episodes), np.ones(n_episodes, bool)
+    lengths, action_sq = np.zeros(n_episodes), 0.0
     while live.any():
         idx = np.flatnonzero(live)
         actions = act(obs[idx])
+        action_sq += float(np.square(actions).sum())
         for j, i in enumerate(idx):
             o, r, term, trunc, _ = envs[i].step(actions[j])
-            obs[i], total[i] = o, total[i] + r
+            obs[i], total[i], lengths[i] = o, total[i] + r, lengths[i] + 1
             live[i] = not (term or trunc)
     for e in envs:
         e.close()
+    if stats is not None:
+        stats.update(action_sq=action_sq / lengths.sum(), length=float(lengths.mean()))
     return total
 
 
@@ -153,12 +160,14 @@ class EvalCallback(L.Callback):
 
     Attributes:
         history: list of ``(step, mean_return, returns)``.
+        stats: per evaluation, ``evaluate``'s ``action_sq`` and ``length``.
         eval_seconds: wall time spent evaluating (excluded from training speed).
     """
 
     def __init__(self, env_id: str, every_n_steps: int, n_episodes: int = 10, seed: int = 2021) -> None:
         self.env_id, self.every_n_steps, self.n_episodes, self.seed = env_id, every_n_steps, n_episodes, seed
         self.history: list[tuple[int, float, list[float]]] = []
+        self.stats: list[dict[str, float]] = []
         self.eval_seconds = 0.0
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
@@ -167,7 +176,9 @@ class EvalCallback(L.Callback):
             if self.history and self.history[-1][0] == step:
                 return
             t0 = time.perf_counter()
-            rets = evaluate(self.env_id, pl_module.act, self.n_episodes, self.seed)
+            stats: dict[str, float] = {}
+            rets = evaluate(self.env_id, pl_module.act, self.n_episodes, self.seed, stats)
+            self.stats.append(stats)
             self.eval_seconds += time.perf_counter() - t0
             self.history.append((step, float(rets.mean()), rets.tolist()))
             pl_module.log("eval/return", float(rets.mean()), on_step=True, on_epoch=False, batch_size=1)

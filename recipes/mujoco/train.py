@@ -207,6 +207,9 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
         "train_steps_per_s": cfg.steps / max(wall - eval_time, 1e-9),
         "n_expert": len(data.expert["obs"]),
         "n_supplementary": len(data.supplementary["obs"]),
+        # What the final policies play: mean |a|² per step and episode length over the last evaluations.
+        "eval_action_sq": float(np.mean([s["action_sq"] for s in evaluator.stats[-cfg.final_evals :]])),
+        "eval_length": float(np.mean([s["length"] for s in evaluator.stats[-cfg.final_evals :]])),
         "curve": [(s, r) for s, r, _ in evaluator.history],
     }
     weighting = [c for c in callbacks if hasattr(c, "weights")]

@@ -247,6 +247,17 @@ def test_log_prob_matches_torch_distributions():
     assert torch.equal(pi.act(obs), torch.tanh(mean))
 
 
+def test_evaluate_reports_action_size_and_length():
+    from recipes.mujoco.policy import evaluate
+
+    stats: dict[str, float] = {}
+    half = evaluate(ENV, lambda obs: np.full((len(obs), 3), 0.5, np.float32), 2, seed=3, stats=stats)
+    assert stats["action_sq"] == pytest.approx(0.75) and 1 <= stats["length"] <= 1000
+    zero: dict[str, float] = {}
+    evaluate(ENV, lambda obs: np.zeros((len(obs), 3), np.float32), 2, seed=3, stats=zero)
+    assert zero["action_sq"] == 0.0 and len(half) == 2
+
+
 @pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc"])
 def test_each_method_trains(trajs, method):
     d = make_setting("noisy_expert", *trajs, subsample=2)
@@ -304,7 +315,8 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
     with open(tmp_path / "out" / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert sorted(r["method"] for r in rows) == ["bc", "iswbc"]
-    for col in ("env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s", "train_steps_per_s"):
+    for col in ("env", "setting", "method", "seed", "steps", "return", "normalized_score", "wall_s", "train_steps_per_s",
+                "eval_action_sq", "eval_length"):  # fmt: skip
         assert all(r[col] != "" for r in rows), col
     assert rows[0]["steps"] == "200"
     for f in ("results.md", "curves.png", "weights.png"):
