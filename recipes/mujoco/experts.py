@@ -129,42 +129,40 @@ def load_expert(env_id: str, directory: str | Path = EXPERT_DIR) -> LinearExpert
     return MLPExpert.load(path) if kind == "mlp" else LinearExpert.load(path)
 
 
-def rollout_returns(env_id: str, policy, n_episodes: int, seed: int) -> np.ndarray:
-    """Returns of ``policy(obs) -> action`` over ``n_episodes`` episodes seeded ``seed + i``."""
+def rollouts(env_id: str, policy, n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Play ``policy(obs) -> action`` for ``n_episodes`` episodes seeded ``seed + i``: each
+    episode's return, length and control cost per step (``-info["reward_ctrl"]``)."""
     env = gym.make(env_id)
-    out = []
+    rets, lens, ctrl = [], [], []
     for i in range(n_episodes):
         obs, _ = env.reset(seed=seed + i)
-        total, done = 0.0, False
+        total, cost, n, done = 0.0, 0.0, 0, False
         while not done:
-            obs, r, term, trunc, _ = env.step(policy(obs))
-            total += float(r)
-            done = term or trunc
-        out.append(total)
+            obs, r, term, trunc, info = env.step(policy(obs))
+            total, cost, n, done = total + float(r), cost - float(info.get("reward_ctrl", 0.0)), n + 1, term or trunc
+        rets.append(total)
+        lens.append(n)
+        ctrl.append(cost / n)
     env.close()
-    return np.asarray(out)
+    return np.asarray(rets), np.asarray(lens), np.asarray(ctrl)
+
+
+def rollout_returns(env_id: str, policy, n_episodes: int, seed: int) -> np.ndarray:
+    """Returns of ``policy(obs) -> action`` over ``n_episodes`` episodes seeded ``seed + i``."""
+    return rollouts(env_id, policy, n_episodes, seed)[0]
 
 
 def action_scale_probe(env_id: str, policy, scales: list[float], n_episodes: int, seed: int) -> list[dict[str, float]]:
-    """Play ``scale * policy(obs)`` for each scale: mean/std return, mean episode length and
-    control cost per step (``-info["reward_ctrl"]``) over ``n_episodes`` episodes seeded
-    ``seed + i``. It tells whether an expert acts harder than its task rewards: on Ant-v5
-    the committed SAC expert scores more with its actions shrunk (README, "Experts")."""
+    """Play ``scale * policy(obs)`` for each scale (:func:`rollouts`): mean/std return, mean and
+    shortest episode length, mean control cost per step. It tells whether an expert acts harder
+    than its task rewards: on Ant-v5 the committed SAC expert scores more with its actions
+    shrunk (README, "Experts")."""
     rows = []
     for scale in scales:
-        rets, lens, ctrl = [], [], []
-        env = gym.make(env_id)
-        for i in range(n_episodes):
-            obs, _ = env.reset(seed=seed + i)
-            total, cost, n, done = 0.0, 0.0, 0, False
-            while not done:
-                obs, r, term, trunc, info = env.step(scale * policy(obs))
-                total, cost, n, done = total + float(r), cost - float(info.get("reward_ctrl", 0.0)), n + 1, term or trunc
-            rets.append(total), lens.append(n), ctrl.append(cost / n)
-        env.close()
-        rows.append({"scale": scale, "return": float(np.mean(rets)), "return_std": float(np.std(rets)),
-                     "length": float(np.mean(lens)), "min_length": float(min(lens)),
-                     "ctrl_cost_per_step": float(np.mean(ctrl))})  # fmt: skip
+        rets, lens, ctrl = rollouts(env_id, lambda obs, s=scale: s * policy(obs), n_episodes, seed)
+        rows.append({"scale": scale, "return": float(rets.mean()), "return_std": float(rets.std()),
+                     "length": float(lens.mean()), "min_length": float(lens.min()),
+                     "ctrl_cost_per_step": float(ctrl.mean())})  # fmt: skip
     return rows
 
 

@@ -194,6 +194,7 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
     eval_time = getattr(evaluator, "eval_seconds", 0.0)
     expert = load_expert(cfg.env, cfg.expert_dir)
     final = float(np.mean([r for _, r, _ in evaluator.history[-cfg.final_evals :]]))
+    last_stats = evaluator.stats[-cfg.final_evals :]
     norm = (final - expert.random_return) / (expert.mean_return - expert.random_return)
     out: dict[str, Any] = {
         "env": cfg.env,
@@ -208,8 +209,8 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
         "n_expert": len(data.expert["obs"]),
         "n_supplementary": len(data.supplementary["obs"]),
         # What the final policies play: mean |a|² per step and episode length over the last evaluations.
-        "eval_action_sq": float(np.mean([s["action_sq"] for s in evaluator.stats[-cfg.final_evals :]])),
-        "eval_length": float(np.mean([s["length"] for s in evaluator.stats[-cfg.final_evals :]])),
+        "eval_action_sq": float(np.mean([s["action_sq"] for s in last_stats])),
+        "eval_length": float(np.mean([s["length"] for s in last_stats])),
         "curve": [(s, r) for s, r, _ in evaluator.history],
     }
     weighting = [c for c in callbacks if hasattr(c, "weights")]
