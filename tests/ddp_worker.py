@@ -1,12 +1,15 @@
 """Worker for the 2-process DDP test (run as a script; Lightning re-launches it per rank).
 
 Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
+With ISWBC_ESTIMATOR=factorised the callback uses the cross-fitted factorised estimator,
+refitted every epoch, instead of the paper's joint discriminator.
 Each rank writes OUT_DIR/rank{r}.pt with the union weights, the indices it trained on per
 epoch, the sampler's global draw per epoch, and the final parameters.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -19,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from helpers import TinyClassifier, label_noise_problem  # noqa: E402
 
 from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union  # noqa: E402
+from lightning_iswbc.estimators import FactorisedClassifierRatio  # noqa: E402
 
 
 class Recorder(TinyClassifier):
@@ -44,8 +48,13 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
-    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(16,),
-                               batch_size=32, gradient_penalty="interpolates", sampler=sampler)
+    if os.environ.get("ISWBC_ESTIMATOR") == "factorised":
+        est = FactorisedClassifierRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+        cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator=est, schedule="refresh",
+                                   refresh_every_n_epochs=1, sampler=sampler)
+    else:
+        cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(16,),
+                                   batch_size=32, gradient_penalty="interpolates", sampler=sampler)
     draws = DrawRecorder(sampler)
     model = Recorder()
     trainer = L.Trainer(
@@ -54,14 +63,13 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         callbacks=[cb, draws, ModelCheckpoint(dirpath=out / "ckpt", save_last=True, every_n_epochs=1)],
     )
     trainer.fit(model, DataLoader(union, batch_size=32, sampler=sampler, collate_fn=batch_collate), ckpt_path=ckpt)
-    assert cb.discriminator is not None
     torch.save(
         {
             "weights": cb.weights,
             "seen": model.seen,
             "draws": draws.draws,
             "params": [p.detach().clone() for p in model.parameters()],
-            "disc": [p.detach().clone() for p in cb.discriminator.parameters()],
+            "disc": [] if cb.discriminator is None else [p.detach().clone() for p in cb.discriminator.parameters()],
         },
         out / f"rank{trainer.global_rank}.pt",
     )

@@ -8,21 +8,23 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import pytest
 import torch
 
 WORKER = Path(__file__).parent / "ddp_worker.py"
 
 
-def run_worker(out: Path, epochs: int, ckpt: Path | None = None) -> list[dict]:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1]), "OMP_NUM_THREADS": "1"}
+def run_worker(out: Path, epochs: int, ckpt: Path | None = None, estimator: str = "paper") -> list[dict]:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1]), "OMP_NUM_THREADS": "1", "ISWBC_ESTIMATOR": estimator}
     cmd = [sys.executable, str(WORKER), str(out), str(epochs)] + ([str(ckpt)] if ckpt else [])
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return [torch.load(out / f"rank{r}.pt", weights_only=False) for r in (0, 1)]
 
 
-def test_ddp_weights_identical_shards_disjoint_and_resume_exact(tmp_path: Path) -> None:
-    full = run_worker(tmp_path / "full", epochs=3)
+@pytest.mark.parametrize("estimator", ["paper", "factorised"])
+def test_ddp_weights_identical_shards_disjoint_and_resume_exact(tmp_path: Path, estimator: str) -> None:
+    full = run_worker(tmp_path / "full", epochs=3, estimator=estimator)
     r0, r1 = full
     # Identical weights and discriminators on every rank (gradients all-reduced, weights all-gathered).
     assert torch.equal(r0["weights"], r1["weights"])
@@ -39,8 +41,8 @@ def test_ddp_weights_identical_shards_disjoint_and_resume_exact(tmp_path: Path) 
 
     # Interrupted after 2 epochs, resumed to 3: the same weights, draws and parameters.
     part = tmp_path / "part"
-    run_worker(part, epochs=2)
-    resumed = run_worker(tmp_path / "resumed", epochs=3, ckpt=part / "ckpt" / "last.ckpt")
+    run_worker(part, epochs=2, estimator=estimator)
+    resumed = run_worker(tmp_path / "resumed", epochs=3, ckpt=part / "ckpt" / "last.ckpt", estimator=estimator)
     for rank in (0, 1):
         assert torch.equal(resumed[rank]["weights"], full[rank]["weights"])
         assert resumed[rank]["draws"][2] == full[rank]["draws"][2]

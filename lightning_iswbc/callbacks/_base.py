@@ -228,25 +228,26 @@ class WeightingCallback(Callback):
             g.copy_(flat[offset : offset + g.numel()].view_as(g))
             offset += g.numel()
 
-    def _over_union(self, fn: Callable[[dict[str, Any]], Tensor], chunk: int) -> Tensor:
+    def _over_union(self, fn: Callable[[dict[str, Any]], Tensor], chunk: int, width: int = 1) -> Tensor:
         """``fn`` on every union sample in batches; under DDP each rank does a contiguous
-        shard and the shards are all-gathered, so every rank ends with the same tensor."""
+        shard and the shards are all-gathered, so every rank ends with the same tensor.
+        ``fn`` gives ``width`` values per sample: the result is ``[n]`` (width 1) or ``[n, width]``."""
         n = len(self.union)
         per_rank = -(-n // self._world_size)
         start, stop = self._rank * per_rank, min(n, (self._rank + 1) * per_rank)
-        parts = [torch.empty(0, device=self._device)]
+        parts = [torch.empty(0, width, device=self._device)]
         with torch.no_grad():
             for lo in range(start, stop, chunk):
                 idx = torch.arange(lo, min(stop, lo + chunk))
-                parts.append(fn(self._to_device(fetch_batch(self.union, idx))).float().reshape(-1))
+                parts.append(fn(self._to_device(fetch_batch(self.union, idx))).float().reshape(len(idx), width))
         mine = torch.cat(parts)
-        if self._world_size == 1:
-            return mine
-        padded = torch.zeros(per_rank, device=self._device)
-        padded[: len(mine)] = mine
-        gathered = [torch.empty_like(padded) for _ in range(self._world_size)]
-        torch.distributed.all_gather(gathered, padded)
-        return torch.cat(gathered)[:n]
+        if self._world_size > 1:
+            padded = torch.zeros(per_rank, width, device=self._device)
+            padded[: len(mine)] = mine
+            gathered = [torch.empty_like(padded) for _ in range(self._world_size)]
+            torch.distributed.all_gather(gathered, padded)
+            mine = torch.cat(gathered)[:n]
+        return mine.squeeze(1) if width == 1 else mine
 
     def _set_union_weights(self, w: Tensor) -> None:
         self._weights = w.detach().to(self._device)

@@ -98,7 +98,7 @@ class DemoDICECallback(DiscriminatorCallback):
         super().__init__(
             expert, union, input_key=input_key, target_key=target_key, target_embedding=target_embedding,
             num_classes=num_classes, embedding_dim=embedding_dim, hidden_sizes=hidden_sizes,
-            shared_backbone=shared_backbone, schedule="joint", batch_size=batch_size,
+            shared_backbone=shared_backbone, schedule="joint", estimator="paper", batch_size=batch_size,
             gradient_penalty="interpolates", gp_coef=gp_coef, optimizer_kwargs=optimizer_kwargs, sampler=sampler,
             inference_batch_size=inference_batch_size, seed=seed, name=name,
         )

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 import lightning.pytorch as pl
 import torch
-from lightning.pytorch.utilities import rank_zero_info
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
 from torch.utils.data import Dataset
 from typing_extensions import override
@@ -15,6 +15,7 @@ from typing_extensions import override
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
 from lightning_iswbc.discriminator import Discriminator, TargetEmbedding
+from lightning_iswbc.estimators import FitContext, RatioEstimator, make_estimator
 from lightning_iswbc.functional.losses import (
     discriminator_accuracy,
     discriminator_loss,
@@ -32,14 +33,27 @@ Penalty = Literal["interpolates", "points"]
 
 
 class DiscriminatorCallback(WeightingCallback):
-    """Trains a discriminator ``c(x, y)`` (expert = 1, union = 0) and weights every union
-    sample by ``w = c / (1 - c) = exp(logit)``, the importance ratio ``d_E / d_U`` of ISW-BC.
+    """Weights every union sample by an estimate of the importance ratio ``w = d_E / d_U`` of
+    ISW-BC. The paper's estimator trains a discriminator ``c(x, y)`` (expert = 1, union = 0)
+    and uses ``w = c / (1 - c) = exp(logit)``; the default estimators are cross-fitted, so no
+    sample is weighted by a model that saw it (:mod:`lightning_iswbc.estimators`).
+
+    Estimators (``estimator=``):
+        - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
+          ``"onehot"``/``"random_projection"``), ``"conditional"`` for continuous ones, and
+          ``"paper"`` when ``schedule="joint"`` is asked for.
+        - ``"paper"``: the published in-sample discriminator, with every schedule and penalty
+          below. It memorises a small trusted set (``disc/...`` diagnostics show it).
+        - ``"crossfit"``, ``"conditional"``, ``"factorised"``, or any
+          :class:`~lightning_iswbc.estimators.RatioEstimator`: fitted on the whole union
+          before training (``pretrain``) or again every ``refresh_every_n_epochs``
+          (``refresh``). Their trusted samples are the union's expert part.
 
     The learner only has to reduce its per-sample loss with the batch's ``weight``
     (:func:`~lightning_iswbc.weighted_mean`); training data must come from
     :func:`~lightning_iswbc.make_union`, whose batches carry ``index``.
 
-    Schedules:
+    Schedules (default ``"joint"`` for the paper's estimator, ``"pretrain"`` otherwise):
         - ``"pretrain"``: fit the discriminator for ``pretrain_steps`` first, freeze it,
           compute every union weight once (the DomainNet protocol; the cheapest).
         - ``"joint"``: one discriminator step per training step on a fresh expert batch
@@ -59,7 +73,9 @@ class DiscriminatorCallback(WeightingCallback):
         num_classes: labels/actions for the one-hot embeddings (default: inferred as
             1 + the largest target in the union).
         embedding_dim: dimension of the random projection (default 512).
-        hidden_sizes: discriminator head widths; ``()`` is a single linear layer.
+        estimator: which ratio estimator (see above); a name or an estimator object.
+        hidden_sizes: discriminator head widths; ``()`` is a single linear layer (with a named
+            cross-fitted estimator: its networks' widths).
         discriminator: a ready :class:`Discriminator` to use instead of building one.
         shared_backbone: feed the head ``pl_module.features(x)`` with the gradient
             stopped instead of ``x`` (the paper's Atari discriminator).
@@ -118,7 +134,8 @@ class DiscriminatorCallback(WeightingCallback):
         hidden_sizes: Sequence[int] = (256, 256),
         discriminator: Discriminator | None = None,
         shared_backbone: bool = False,
-        schedule: Schedule = "joint",
+        estimator: str | RatioEstimator = "auto",
+        schedule: Schedule | None = None,
         pretrain_steps: int = 0,
         refresh_every_n_epochs: int = 1,
         refresh_steps: int | None = None,
@@ -140,9 +157,15 @@ class DiscriminatorCallback(WeightingCallback):
     ) -> None:
         super().__init__(expert, union, input_key=input_key, target_key=target_key, batch_size=batch_size,
                          sampler=sampler, seed=seed, name=name)
+        self.estimator = self._resolve_estimator(
+            estimator, schedule, target_embedding, num_classes, hidden_sizes, discriminator, gradient_penalty,
+            disc_update_every, gp_every, pretrain_steps,
+        )
+        if schedule is None:
+            schedule = "joint" if self.estimator == "paper" else "pretrain"
         if schedule not in ("pretrain", "joint", "refresh"):
             raise ValueError(f"`schedule` should be 'pretrain', 'joint' or 'refresh', got {schedule!r}")
-        if schedule in ("pretrain", "refresh") and pretrain_steps < 1:
+        if self.estimator == "paper" and schedule in ("pretrain", "refresh") and pretrain_steps < 1:
             raise ValueError(f"schedule={schedule!r} needs `pretrain_steps` >= 1, got {pretrain_steps}")
         if disc_update_every < 1:
             raise ValueError(f"`disc_update_every` should be >= 1, got {disc_update_every}")
@@ -177,6 +200,7 @@ class DiscriminatorCallback(WeightingCallback):
         self._num_batches = 0  # union batches seen by the joint schedule
         self._zero_count = self._seen_count = 0
         self._pretrained = False
+        self._num_fits = 0
         self._last_metrics: dict[str, Tensor] = {}
 
     # ----------------------------------------------------------------- Lightning hooks
@@ -185,6 +209,9 @@ class DiscriminatorCallback(WeightingCallback):
         super().setup(trainer, pl_module, stage)
         if self.shared_backbone:
             require_method(pl_module, HasFeatures, "shared_backbone=True")
+        if isinstance(self.estimator, RatioEstimator):
+            self._apply_pending_state()
+            return
         if self.discriminator is None:
             self.discriminator = self._build_discriminator(pl_module)
         self.discriminator.to(self._device)
@@ -194,6 +221,10 @@ class DiscriminatorCallback(WeightingCallback):
 
     @override
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if isinstance(self.estimator, RatioEstimator):
+            if not self._pretrained:
+                self._fit_estimator(pl_module)
+            return
         if self.schedule in ("pretrain", "refresh") and not self._pretrained:
             rank_zero_info(f"DiscriminatorCallback: fitting the discriminator for {self.pretrain_steps} steps")
             self._fit(pl_module, self.pretrain_steps)
@@ -210,7 +241,17 @@ class DiscriminatorCallback(WeightingCallback):
             pl_module.log_dict(self._last_metrics, on_step=False, on_epoch=True, batch_size=1)
 
     @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if isinstance(self.estimator, RatioEstimator):  # nothing to build first
+            self._load(state_dict)
+        else:
+            super().load_state_dict(state_dict)
+
+    @override
     def state_dict(self) -> dict[str, Any]:
+        if isinstance(self.estimator, RatioEstimator):
+            return {**self._base_state(), "estimator": self.estimator.state_dict(), "pretrained": self._pretrained,
+                    "num_fits": self._num_fits}  # fmt: skip
         assert self.discriminator is not None and self._optimizer is not None
         return {
             **self._base_state(),
@@ -256,6 +297,9 @@ class DiscriminatorCallback(WeightingCallback):
             self._zero_count = self._seen_count = 0
             self._refresh_union_weights(pl_module)
         elif self.schedule == "refresh" and (trainer.current_epoch + 1) % self.refresh_every_n_epochs == 0:
+            if isinstance(self.estimator, RatioEstimator):
+                self._fit_estimator(pl_module)
+                return
             self._fit(pl_module, self.refresh_steps)
             self._refresh_union_weights(pl_module)
 
@@ -314,6 +358,76 @@ class DiscriminatorCallback(WeightingCallback):
         self._last_metrics = {"disc/loss": loss.detach(), "disc/acc_expert": acc_e, "disc/acc_union": acc_u}
         return lu.detach()
 
+    # ----------------------------------------------------------------- cross-fitted estimators
+    def _resolve_estimator(self, estimator: str | RatioEstimator, schedule: Schedule | None, target_embedding: Any,
+                           num_classes: int | None, hidden_sizes: Sequence[int], discriminator: Discriminator | None,
+                           gradient_penalty: Any, disc_update_every: int, gp_every: int,
+                           pretrain_steps: int) -> str | RatioEstimator:  # fmt: skip
+        paper_only = {
+            "schedule='joint'": schedule == "joint",
+            "discriminator": discriminator is not None,
+            "gradient_penalty": gradient_penalty is not None,
+            "disc_update_every": disc_update_every != 1,
+            "gp_every": gp_every != 1,
+            "pretrain_steps": pretrain_steps != 0,
+        }
+        used = [k for k, v in paper_only.items() if v]
+        if isinstance(estimator, RatioEstimator):
+            est: str | RatioEstimator = estimator
+        elif estimator == "auto" and used == ["schedule='joint'"]:
+            est = "paper"  # the only estimator that steps with the learner
+        elif estimator == "auto" and used:
+            rank_zero_warn(
+                f"DiscriminatorCallback: {', '.join(used)} configure the paper's in-sample discriminator, so "
+                "estimator='paper' is used; pass estimator='paper' to say so, or drop them for the cross-fitted default"
+            )
+            est = "paper"
+        elif estimator == "paper":
+            est = "paper"
+        else:
+            if estimator == "auto":
+                discrete = num_classes is not None or not isinstance(target_embedding, str) or target_embedding != "identity"
+                estimator = "factorised" if discrete else "conditional"
+            kwargs: dict[str, Any] = {}
+            if tuple(hidden_sizes) != (256, 256):
+                kwargs["hidden_sizes"] = tuple(hidden_sizes)
+            est = make_estimator(estimator, **kwargs)
+        if est == "paper":
+            return est
+        if used:
+            raise ValueError(
+                f"{', '.join(used)} configure the paper's in-sample discriminator, but estimator={getattr(est, 'name', est)!r}"
+                " is cross-fitted; pass estimator='paper' to use them, or configure the estimator object instead"
+            )
+        n_e = self.union.num_expert
+        if len(self.expert) != n_e:  # type: ignore[arg-type]
+            raise ValueError(
+                f"the expert set has {len(self.expert)} samples but the union's expert part has {n_e}: "  # type: ignore[arg-type]
+                "cross-fitted estimators take the trusted samples from the union, so build it with "
+                "make_union(expert, supplementary) from the same expert set"
+            )
+        return est
+
+    def _fit_estimator(self, pl_module: pl.LightningModule) -> None:
+        assert isinstance(self.estimator, RatioEstimator)
+        discrete = not isinstance(self.target_embedding, str) or self.target_embedding != "identity"
+        emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim).to(self._device)
+        num_classes = getattr(emb, "num_classes", None) if discrete else None
+        ctx = FitContext(
+            union=self.union, input_key=self.input_key, target_key=self.target_key,
+            encode=lambda x: self._encode(pl_module, x), target_embedding=emb, num_classes=num_classes,
+            device=self._device, seed=self.seed + 1000 * self._num_fits, generator=self._step_generator,
+            all_reduce_grads=self._all_reduce_grads, over_union=self._over_union,
+            inference_batch_size=self.inference_batch_size,
+        )  # fmt: skip
+        rank_zero_info(f"DiscriminatorCallback: fitting the {self.estimator.name} estimator")
+        with torch.enable_grad():
+            log_ratio = self.estimator.fit(ctx)
+        self._num_fits += 1
+        self._pretrained = True
+        self._last_metrics = {k: torch.tensor(v) for k, v in self.estimator.diagnostics.items()}
+        self._set_union_weights(self._postprocess(log_ratio))
+
     def _build_discriminator(self, pl_module: pl.LightningModule) -> Discriminator:
         sample = self.expert[0]
         x = torch.as_tensor(sample[self.input_key]).unsqueeze(0)
@@ -329,6 +443,19 @@ class DiscriminatorCallback(WeightingCallback):
             return Discriminator(input_dim, emb, hidden_sizes=self.hidden_sizes)
 
     def _load(self, state: dict[str, Any]) -> None:
+        if isinstance(self.estimator, RatioEstimator):
+            if "estimator" not in state:
+                raise ValueError("this checkpoint was written by the paper's in-sample discriminator; resume it "
+                                 "with DiscriminatorCallback(estimator='paper', ...)")  # fmt: skip
+            self.estimator.load_state_dict(state["estimator"])
+            self._pretrained = bool(state["pretrained"])
+            self._num_fits = int(state.get("num_fits", 0))
+            self._last_metrics = {k: torch.tensor(v) for k, v in self.estimator.diagnostics.items()}
+            self._load_base_state(state)
+            return
+        if "discriminator" not in state:
+            raise ValueError("this checkpoint was written by a cross-fitted estimator; resume it with the same "
+                             "`estimator=` it was trained with")  # fmt: skip
         assert self.discriminator is not None and self._optimizer is not None
         self.discriminator.load_state_dict(state["discriminator"])
         self._optimizer.load_state_dict(state["optimizer"])

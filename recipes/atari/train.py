@@ -147,14 +147,14 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
     if cfg.method == "iswbc":
         return DiscriminatorCallback(
             data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=512, hidden_sizes=hidden, shared_backbone=True, schedule="joint",
+            embedding_dim=512, hidden_sizes=hidden, shared_backbone=True, schedule="joint", estimator="paper",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
         )  # fmt: skip
     if cfg.method == "iswbc_cnn":
         torch.manual_seed(cfg.seed + 1)
         disc = Discriminator(512, RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden, encoder=NatureCNN())
         return DiscriminatorCallback(
-            data.expert, data.union, **common, discriminator=disc, schedule="joint",
+            data.expert, data.union, **common, discriminator=disc, schedule="joint", estimator="paper",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
         )  # fmt: skip
     if cfg.method == "demodice":

@@ -7,7 +7,8 @@ images), so it runs anywhere with no download:
 - supplementary set: the rest of the training split with a fraction ``noise`` of labels
   corrupted, symmetric (uniform over the other classes) or pair-flip (class k -> k+1);
 - learners, one MLP recipe for all: BC (trusted only), NBCU (union, weight 1), ISW-BC
-  (union, ``DiscriminatorCallback`` weights), oracle (trusted + the clean supplementary
+  (union, ``DiscriminatorCallback`` weights from the default cross-fitted factorised
+  estimator), ISW-BC with the paper's in-sample discriminator (``iswbc_paper``), oracle (trusted + the clean supplementary
   samples only: the ceiling of any data selection; it uses the corruption flags, which no
   other learner sees);
 - metric: accuracy on a clean held-out test split; for ISW-BC also the effective sample
@@ -33,8 +34,9 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union, weighted_mean
+from lightning_iswbc.estimators import FactorisedClassifierRatio
 
-METHODS = ("bc", "nbcu", "iswbc", "oracle")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
 
 
 @dataclass
@@ -53,15 +55,23 @@ class Config:
     batch_size: int = 64
     lr: float = 1e-3
     hidden: int = 256
+    estimator_steps: int = 500
+    """ISW-BC (default estimator): steps of the cross-fitted p_E/p_U heads before refinement."""
+    refine_steps: int = 1000
+    """ISW-BC: steps of each refinement round of p_E."""
+    rounds: int = 3
+    """ISW-BC: at most this many refinement rounds (the one kept is chosen on held-out trusted labels)."""
+    delta: float = 0.5
+    """ISW-BC (default estimator): weights below this are dropped (the paper's δ)."""
     disc_steps: int = 300
-    """Discriminator steps before the classifier trains (the ``pretrain`` schedule)."""
+    """``iswbc_paper``: discriminator steps before the classifier trains and per refresh."""
     disc_lr: float = 1e-3
     disc_hidden: int = 256
     disc_weight_decay: float = 1e-4
     clip_max: float = 10.0
     """Cap on the importance weights (variance control)."""
     disc_input: str = "classifier"
-    """``pixels``: the discriminator sees [image, one-hot label] and is fitted once
+    """``iswbc_paper`` only. ``pixels``: the discriminator sees [image, one-hot label] and is fitted once
     (``pretrain``). ``classifier``: it sees the classifier's own penultimate features
     (shared backbone, gradient stopped) and is re-fitted every ``refresh_every`` epochs."""
     refresh_every: int = 10
@@ -143,11 +153,16 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
     elif method == "oracle":
         clean = ~flags
         train = TensorDictDataset({k: torch.cat([expert[k], supp[k][clean]]) for k in expert})
-    elif method in ("nbcu", "iswbc"):
+    elif method in ("nbcu", "iswbc", "iswbc_paper"):
         train = make_union(expert, supp, is_corrupted=flags)
-        if method == "iswbc":
+        if method == "iswbc":  # the library's default: the cross-fitted factorised estimator
+            est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds)
+            disc = DiscriminatorCallback(expert, train, target_embedding="onehot", num_classes=10, estimator=est,
+                                         clip_max=cfg.clip_max, delta=cfg.delta, seed=seed)  # fmt: skip
+            callbacks.append(disc)
+        elif method == "iswbc_paper":
             disc = DiscriminatorCallback(
-                expert, train, target_embedding="onehot", num_classes=10,
+                expert, train, target_embedding="onehot", num_classes=10, estimator="paper",
                 schedule="pretrain" if cfg.disc_input == "pixels" else "refresh",
                 shared_backbone=cfg.disc_input == "classifier", refresh_every_n_epochs=cfg.refresh_every,
                 pretrain_steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
@@ -173,7 +188,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
                               "accuracy": model.accuracy(test), "wall_s": round(time.time() - start, 2)}
     if disc is not None:
         m = disc.weight_metrics()
-        row |= {"ess": m["weights/ess"], "mean_w_clean": m["weights/mean_clean"],
+        row |= {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"], "mean_w_clean": m["weights/mean_clean"],
                 "mean_w_corrupted": m["weights/mean_corrupted"], "auc_clean_vs_corrupted": m["weights/auc_clean_vs_corrupted"]}
     return row
 
@@ -191,8 +206,9 @@ def summarize(rows: list[dict[str, object]], cfg: Config) -> str:
         f"Noisy-label digits: {cfg.n_trusted} trusted samples, seeds {cfg.seeds}, {cfg.steps} steps; "
         "test accuracy (%) on a clean split, mean ± std over seeds",
         "",
-        "| setting | method | accuracy (%) | ESS (fraction) | mean w clean | mean w corrupted | AUC clean vs corrupted |",
-        "|---|---|---|---|---|---|---|",
+        "| setting | method | accuracy (%) | ESS (fraction) | mean w trusted | mean w clean | mean w corrupted "
+        "| AUC clean vs corrupted |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for setting in cfg.settings:
         for method in cfg.methods:
@@ -200,6 +216,7 @@ def summarize(rows: list[dict[str, object]], cfg: Config) -> str:
             col = lambda k, rs=rs: [float(r[k]) for r in rs if k in r]  # type: ignore[arg-type]  # noqa: E731
             lines.append(
                 f"| {setting} | {method} | {ms(col('accuracy'))} | {ms(col('ess'), False)} | "
+                f"{ms(col('mean_w_trusted'), False)} | "
                 f"{ms(col('mean_w_clean'), False)} | {ms(col('mean_w_corrupted'), False)} | "
                 f"{ms(col('auc_clean_vs_corrupted'), False)} |"
             )
@@ -212,13 +229,16 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     p.add_argument("--settings", default=",".join(cfg.settings), help="kind:rate list, kind symmetric|pairflip")
     p.add_argument("--methods", default=",".join(cfg.methods), help=f"subset of {','.join(METHODS)}")
     p.add_argument("--seeds", default=",".join(map(str, cfg.seeds)))
-    for name in ("n_trusted", "steps", "batch_size", "disc_steps"):
+    for name in ("n_trusted", "steps", "batch_size", "disc_steps", "estimator_steps", "refine_steps", "rounds"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(cfg, name))
+    p.add_argument("--delta", type=float, default=cfg.delta, help="ISW-BC: drop weights below this (the paper's δ)")
     p.add_argument("--out", default=cfg.out, help="folder for results.csv and results.md")
     p.add_argument("--no-progress", action="store_true", help="hide Lightning's progress bars")
     a = p.parse_args(argv)
     cfg = Config(settings=a.settings.split(","), methods=a.methods.split(","), seeds=[int(s) for s in a.seeds.split(",")],
-                 n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps, out=a.out,
+                 n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps,
+                 estimator_steps=a.estimator_steps,
+                 refine_steps=a.refine_steps, rounds=a.rounds, delta=a.delta, out=a.out,
                  progress=not a.no_progress)
     for m in cfg.methods:
         if m not in METHODS:

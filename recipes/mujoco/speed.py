@@ -105,6 +105,7 @@ def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str |
             DiscriminatorCallback(
                 expert,
                 union,
+                estimator="paper",
                 schedule=schedule,
                 pretrain_steps=50 if schedule == "pretrain" else 0,
                 **{"gradient_penalty": "interpolates", **cb_kwargs},

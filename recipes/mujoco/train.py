@@ -149,6 +149,7 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
                 DiscriminatorCallback(
                     data.expert,
                     train_set,
+                    estimator="paper",  # the published configuration; see recipes/mujoco/README.md
                     schedule="joint",
                     gradient_penalty="interpolates",
                     gp_coef=cfg.gp_coef,

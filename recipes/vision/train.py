@@ -181,7 +181,7 @@ def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_class
         return DiscriminatorCallback(
             expert, union, input_key="features", target_key="label", target_embedding="random_projection",
             num_classes=num_classes, embedding_dim=cfg.embedding_dim, hidden_sizes=cfg.disc_hidden_sizes,
-            schedule="refresh" if shared else "pretrain", shared_backbone=shared,
+            schedule="refresh" if shared else "pretrain", shared_backbone=shared, estimator="paper",
             refresh_every_n_epochs=cfg.refresh_every, pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
             clip_min=cfg.clip_min, gradient_penalty=cfg.gradient_penalty, gp_coef=cfg.gp_coef,
             optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)

@@ -188,7 +188,7 @@ def test_all_zero_weights_after_clipping_stop_training_with_a_reason() -> None:
     ("kwargs", "error", "match"),
     [
         ({"schedule": "sometimes"}, ValueError, "`schedule` should be"),
-        ({"schedule": "pretrain", "pretrain_steps": 0}, ValueError, "needs `pretrain_steps` >= 1"),
+        ({"schedule": "pretrain", "pretrain_steps": 0, "estimator": "paper"}, ValueError, "needs `pretrain_steps` >= 1"),
         ({"gradient_penalty": "wgan"}, ValueError, "`gradient_penalty` should be"),
         ({"clip_max": 0.1, "clip_min": 0.2}, ValueError, "`clip_max` should be > `clip_min`"),
         ({"input_key": "state"}, KeyError, "no key 'state'"),

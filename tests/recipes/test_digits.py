@@ -37,14 +37,16 @@ def test_corrupt_rejects_bad_settings() -> None:
 def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "recipes.digits", "--settings", "pairflip:0.6", "--seeds", "0", "--steps", "60",
-           "--disc-steps", "60", "--no-progress", "--out", str(tmp_path)]
+           "--disc-steps", "60",
+           "--estimator-steps", "60", "--refine-steps", "60", "--rounds", "1", "--no-progress", "--out", str(tmp_path)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(tmp_path / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["method"] for r in rows] == ["bc", "nbcu", "iswbc", "oracle"]
+    assert [r["method"] for r in rows] == ["bc", "nbcu", "iswbc", "iswbc_paper", "oracle"]
     assert all(0 <= float(r["accuracy"]) <= 1 for r in rows)
-    assert float(rows[2]["mean_w_clean"]) > float(rows[2]["mean_w_corrupted"])
+    for row in rows[2:4]:  # both estimators put more weight on clean samples than on corrupted ones
+        assert float(row["mean_w_clean"]) > float(row["mean_w_corrupted"])
     assert "| pairflip:0.6 | iswbc |" in (tmp_path / "results.md").read_text()
     assert "| pairflip:0.6 | iswbc |" in proc.stdout
 

@@ -1,0 +1,570 @@
+"""Ratio estimators: honest, out-of-fold estimates of the density ratio ``d_E / d_U``.
+
+A discriminator fitted on the same few trusted samples it later weights memorises them: their
+weight inflates towards ``n_union / n_trusted`` and the learner trains on them alone (BC in
+disguise). The estimators here follow two principles (``DESIGN.md``, "Honest weights"):
+
+- **out-of-fold** (cross-fitting): the union is split into ``folds`` parts; member ``k`` of an
+  ensemble is fitted on every part but ``k`` and weights only the samples of part ``k``, so
+  every union sample, trusted ones included, is weighted by a model that never saw it;
+- **factorise where it helps**: ``d_E(x, y) / d_U(x, y) = [d_E(x) / d_U(x)] · [p_E(y|x) / p_U(y|x)]``.
+  The conditional ratio is estimated with a learner of the task's own kind (two classifier
+  heads, one fitted on trusted data, one on the union), which knows far more about whether a
+  label fits an input than a discriminator on a hundred points; the marginal ratio, from a
+  discriminator on ``x`` alone, is tempered by a power in ``[0, 1]``.
+
+Every estimator returns one **log-ratio per union sample** (``log w``, expert is high); the
+weighting callback turns it into weights (clipping, δ, normalisation) exactly as it does a
+discriminator's logits, since ``w = exp(logit)`` at a discriminator's optimum.
+
+The ``folds`` members are trained together as one batched network (:class:`EnsembleMLP`), so
+cross-fitting costs far less than ``folds`` separate fits on a CPU.
+
+Estimators, by name (:func:`make_estimator`):
+
+- ``"crossfit"``: :class:`CrossFitDiscriminator`, the paper's discriminator on ``(x, y)``,
+  cross-fitted;
+- ``"conditional"``: :class:`ConditionalRatio`, the cross-fitted joint ratio divided by a
+  cross-fitted ``x``-only ratio (tempered): what imitation from one trajectory needs;
+- ``"factorised"``: :class:`FactorisedClassifierRatio`, ``p_E(y|x) / p_U(y|x)`` from cross-fitted
+  classifier heads, refined in rounds, for discrete targets (labels, discrete actions).
+
+The in-sample discriminator of the paper (joint/pretrain/refresh, gradient penalties) stays
+inside :class:`~lightning_iswbc.DiscriminatorCallback` as ``estimator="paper"``.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from lightning_iswbc.data import UnionDataset, fetch_batch
+from lightning_iswbc.discriminator import TargetEmbedding
+
+__all__ = [
+    "ConditionalRatio",
+    "CrossFitDiscriminator",
+    "EnsembleMLP",
+    "FactorisedClassifierRatio",
+    "FitContext",
+    "FoldSplit",
+    "RatioEstimator",
+    "make_estimator",
+]
+
+
+# ---------------------------------------------------------------------------- networks
+class EnsembleLinear(nn.Module):
+    """``members`` independent linear layers applied as one batched matmul: ``[M, n, i] -> [M, n, o]``."""
+
+    def __init__(self, members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features))
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation, per member
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleMLP(nn.Module):
+    """``members`` MLPs of the same shape, evaluated together.
+
+    Args:
+        members: number of independent networks.
+        in_features: input size.
+        hidden_sizes: hidden widths; ``()`` makes each member linear.
+        out_features: output size.
+
+    Example:
+        >>> net = EnsembleMLP(3, 4, (8,), 2)
+        >>> net(torch.randn(3, 5, 4)).shape
+        torch.Size([3, 5, 2])
+    """
+
+    def __init__(self, members: int, in_features: int, hidden_sizes: Sequence[int], out_features: int) -> None:
+        super().__init__()
+        if members < 1:
+            raise ValueError(f"`members` should be >= 1, got {members}")
+        layers: list[nn.Module] = []
+        width = in_features
+        for h in hidden_sizes:
+            layers += [EnsembleLinear(members, width, h), nn.ReLU()]
+            width = h
+        layers.append(EnsembleLinear(members, width, out_features))
+        self.net = nn.Sequential(*layers)
+        self.members = members
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+# ---------------------------------------------------------------------------- folds
+class FoldSplit:
+    """A seeded, balanced assignment of ``n`` samples to ``folds`` parts, and draws outside a part.
+
+    Draws for member ``k`` come from every sample *not* in fold ``k``, with probability
+    proportional to a per-sample weight, by inverse CDF over one cumulative sum (memory
+    ``O(n)``, any ``n``).
+
+    Example:
+        >>> split = FoldSplit(10, folds=5, seed=0)
+        >>> idx = split.draw_outside(torch.tensor([0, 0, 3]), 4, torch.ones(10), torch.Generator().manual_seed(0))
+        >>> bool((split.fold[idx] != torch.tensor([[0], [0], [3]])).all())
+        True
+    """
+
+    def __init__(self, n: int, folds: int, seed: int) -> None:
+        if folds < 2:
+            raise ValueError(f"cross-fitting needs `folds` >= 2, got {folds}")
+        if n < folds:
+            raise ValueError(f"cannot split {n} samples into {folds} folds; lower `folds`")
+        g = torch.Generator().manual_seed(seed)
+        self.n, self.folds = n, folds
+        self.fold = torch.empty(n, dtype=torch.long)
+        self.fold[torch.randperm(n, generator=g)] = torch.arange(n) % folds
+        self.order = torch.argsort(self.fold, stable=True)  # sample indices grouped by fold
+        counts = torch.bincount(self.fold, minlength=folds)
+        self.starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+
+    def draw_outside(self, members_fold: Tensor, count: int, weights: Tensor, g: torch.Generator) -> Tensor:
+        """``[len(members_fold), count]`` sample indices, row ``m`` drawn ∝ ``weights`` outside fold ``members_fold[m]``."""
+        cum = torch.cumsum(weights.double()[self.order], 0)
+        cum0 = torch.cat([torch.zeros(1, dtype=cum.dtype), cum])
+        lo, hi = cum0[self.starts[members_fold]], cum0[self.starts[members_fold + 1]]
+        allowed = cum0[-1] - (hi - lo)
+        if bool((allowed <= 0).any()):
+            bad = int(members_fold[allowed <= 0][0])
+            raise ValueError(f"no sample outside fold {bad} has a positive weight: too few trusted samples for the folds")
+        u = torch.rand(len(members_fold), count, generator=g, dtype=torch.float64) * allowed[:, None]
+        u = torch.where(u < lo[:, None], u, u + (hi - lo)[:, None])  # skip fold k's mass
+        pos = torch.searchsorted(cum, u.reshape(-1), right=True).clamp_(max=self.n - 1)
+        return self.order[pos].reshape(len(members_fold), count)
+
+
+# ---------------------------------------------------------------------------- the component
+@dataclass
+class FitContext:
+    """What an estimator needs from the callback that runs it (no Lightning inside).
+
+    Attributes:
+        union: the union dataset; its ``is_expert`` marks the trusted samples.
+        input_key, target_key: batch keys of ``x`` and ``y``.
+        encode: ``x -> features`` (identity, or the learner's ``features`` with the gradient stopped).
+        target_embedding: embedding of ``y`` for discriminators.
+        num_classes: number of labels for classifier heads (``None`` for continuous targets).
+        device: where the networks live.
+        seed: the run's seed; every draw is a pure function of (seed, rank, step).
+        generator: ``generator(*tags)`` gives a seeded ``torch.Generator`` (rank included).
+        all_reduce_grads: averages gradients across DDP ranks (a no-op on one process).
+        over_union: ``over_union(fn, chunk, width)`` applies ``fn`` (``batch -> [B, width]``) to
+            every union batch, sharded across ranks and all-gathered: ``[len(union), width]``.
+        inference_batch_size: chunk size of the union-wide pass.
+    """
+
+    union: UnionDataset
+    input_key: str
+    target_key: str
+    encode: Callable[[Tensor], Tensor]
+    target_embedding: TargetEmbedding | None
+    num_classes: int | None
+    device: torch.device
+    seed: int
+    generator: Callable[..., torch.Generator]
+    all_reduce_grads: Callable[[Any], None]
+    over_union: Callable[[Callable[[dict[str, Any]], Tensor], int, int], Tensor]
+    inference_batch_size: int = 4096
+
+
+class RatioEstimator(ABC):
+    """Base class: ``fit(ctx)`` returns ``log d_E/d_U`` for every union sample.
+
+    Subclasses implement :meth:`fit`; they record what they learnt about themselves in
+    :attr:`diagnostics` (``disc/...`` metrics: held-out log-loss, the memorisation gauge) and
+    keep their networks in :meth:`state_dict`.
+    """
+
+    name: str = "estimator"
+
+    def __init__(self) -> None:
+        self.diagnostics: dict[str, float] = {}
+        self._fits = 0
+
+    @abstractmethod
+    def fit(self, ctx: FitContext) -> Tensor:
+        """Fit on the union (trusted = ``ctx.union.is_expert``); the out-of-fold log-ratio ``[len(union)]``."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"fits": self._fits, "diagnostics": dict(self.diagnostics)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._fits = int(state.get("fits", 0))
+        self.diagnostics = dict(state.get("diagnostics", {}))
+
+
+def _trusted_count(ctx: FitContext, folds: int) -> int:
+    n_e = int(ctx.union.is_expert.sum())
+    if n_e < 2:
+        raise ValueError(f"cross-fitted estimators need at least 2 trusted samples, got {n_e}; use estimator='paper'")
+    return min(folds, n_e)
+
+
+def _batch(ctx: FitContext, idx: Tensor) -> tuple[Tensor, Tensor]:
+    """Encoded ``x`` ``[M, B, d]`` and raw ``y`` ``[M, B, ...]`` at union indices ``idx`` ``[M, B]``."""
+    b = fetch_batch(ctx.union, idx.reshape(-1))
+    x = ctx.encode(b[ctx.input_key].to(ctx.device)).float()
+    y = torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+    return x.reshape(*idx.shape, -1), y.reshape(*idx.shape, *y.shape[1:])
+
+
+class _FoldEnsemble:
+    """Shared machinery of the cross-fitted estimators: a seeded split, one batched ensemble
+    with ``groups × folds`` members (group ``g``'s member ``k`` is fitted outside fold ``k``),
+    seeded draws, steps with DDP all-reduce, and the out-of-fold pass over the union."""
+
+    def __init__(self, ctx: FitContext, folds: int, groups: int, in_dim: int, hidden: Sequence[int], out_dim: int,
+                 lr: float, weight_decay: float, tag: int) -> None:  # fmt: skip
+        self.ctx, self.folds, self.groups, self.tag = ctx, folds, groups, tag
+        self.split = FoldSplit(len(ctx.union), folds, seed=ctx.seed + 7919 * tag)
+        with torch.random.fork_rng(devices=[]):  # same network on every rank and every rerun
+            torch.manual_seed(ctx.seed + 104729 * tag)
+            self.net = EnsembleMLP(groups * folds, in_dim, hidden, out_dim).to(ctx.device)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        self.member_fold = torch.arange(folds).repeat(groups)
+        self.steps_done = 0
+
+    def draw(self, weights: Sequence[Tensor], count: int, g: torch.Generator) -> Tensor:
+        """``[groups·folds, count]`` union indices: group ``g`` drawn ∝ ``weights[g]`` outside each member's fold."""
+        k = torch.arange(self.folds)
+        return torch.cat([self.split.draw_outside(k, count, w, g) for w in weights])
+
+    def step(self, loss: Tensor) -> None:
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"a ratio estimator's loss became {loss.item()}: check the inputs for NaN/inf")
+        self.opt.zero_grad(set_to_none=True)
+        (loss * self.net.members).backward()  # each member's own mean loss gets a unit-scale gradient
+        self.ctx.all_reduce_grads(self.net.parameters())
+        self.opt.step()
+        self.steps_done += 1
+
+    def generator(self, *tags: int) -> torch.Generator:
+        return self.ctx.generator(50 + self.tag, *tags)
+
+    def out_of_fold(self, per_member: Tensor, group: int) -> Tensor:
+        """Group ``group``'s out-of-fold values: sample ``i`` read from the member that never saw fold ``fold[i]``."""
+        rows = group * self.folds + self.split.fold.to(per_member.device)
+        return per_member[rows, torch.arange(per_member.shape[1], device=per_member.device)]
+
+    def in_fold(self, per_member: Tensor, group: int) -> Tensor:
+        """Group ``group``'s values from a member that *did* train on each sample (the memorisation gauge)."""
+        rows = group * self.folds + (self.split.fold.to(per_member.device) + 1) % self.folds
+        return per_member[rows, torch.arange(per_member.shape[1], device=per_member.device)]
+
+
+def _gauge(in_sample: Tensor, out_of_fold: Tensor, is_e: Tensor) -> float:
+    """Mean weight the estimator gives trusted samples it trained on, over the mean it gives them held out."""
+    w_in, w_out = in_sample[is_e].clamp(max=30).exp(), out_of_fold[is_e].clamp(max=30).exp()
+    return float(w_in.mean() / w_out.mean().clamp(min=1e-12))
+
+
+class CrossFitDiscriminator(RatioEstimator):
+    """The paper's discriminator, cross-fitted: member ``k`` tells trusted from union samples
+    outside fold ``k`` and gives the log-ratio of fold ``k``'s samples.
+
+    Args:
+        folds: number of folds ``K`` (members); capped at the number of trusted samples.
+        steps: Adam steps (all members at once).
+        batch_size: trusted and union samples per member per step.
+        hidden_sizes: hidden widths of each member.
+        lr, weight_decay: Adam's.
+        use_target: ``True`` for ``c(x, y)`` (joint ratio); ``False`` for ``c(x)``, the marginal
+            ratio ``d_E(x) / d_U(x)``.
+
+    Example:
+        >>> est = CrossFitDiscriminator(folds=3, steps=10, batch_size=8, hidden_sizes=(8,))
+        >>> est.name
+        'crossfit'
+    """
+
+    name = "crossfit"
+
+    def __init__(self, folds: int = 5, steps: int = 1000, batch_size: int = 256, hidden_sizes: Sequence[int] = (256, 256),
+                 lr: float = 1e-3, weight_decay: float = 1e-4, use_target: bool = True) -> None:  # fmt: skip
+        super().__init__()
+        _check_common(folds, steps, batch_size)
+        self.folds, self.steps, self.batch_size = folds, steps, batch_size
+        self.hidden_sizes, self.lr, self.weight_decay = tuple(hidden_sizes), lr, weight_decay
+        self.use_target = use_target
+        self._ens: _FoldEnsemble | None = None
+
+    def _z(self, ctx: FitContext, x: Tensor, y: Tensor) -> Tensor:
+        if not self.use_target:
+            return x
+        assert ctx.target_embedding is not None
+        lead = x.shape[:-1]
+        e = ctx.target_embedding(y.reshape(-1, *y.shape[len(lead):]))
+        return torch.cat([x, e.reshape(*lead, -1)], dim=-1)
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        folds = _trusted_count(ctx, self.folds)
+        is_e = ctx.union.is_expert
+        x0, y0 = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
+        ens = _FoldEnsemble(ctx, folds, 1, self._z(ctx, x0, y0).shape[-1], self.hidden_sizes, 1, self.lr,
+                            self.weight_decay, tag=self._fits * 4 + (1 if self.use_target else 2))  # fmt: skip
+        trusted, ones = is_e.float(), torch.ones(len(is_e))
+        bce = nn.functional.binary_cross_entropy_with_logits
+        for s in range(self.steps):
+            g = ens.generator(s)
+            ie, iu = ens.draw([trusted], self.batch_size, g), ens.draw([ones], self.batch_size, g)
+            (xe, ye), (xu, yu) = _batch(ctx, ie), _batch(ctx, iu)
+            le, lu = ens.net(self._z(ctx, xe, ye)).squeeze(-1), ens.net(self._z(ctx, xu, yu)).squeeze(-1)
+            loss = bce(le, torch.ones_like(le)) + bce(lu, torch.zeros_like(lu))
+            ens.step(loss)
+
+        per_member = self._all_logits(ctx, ens)
+        oof = ens.out_of_fold(per_member, 0)
+        is_e_d = is_e.to(oof.device)
+        # Held-out discriminator log-loss: the binary cross-entropy of out-of-fold logits.
+        held = bce(oof[is_e_d], torch.ones_like(oof[is_e_d])) + bce(oof, torch.zeros_like(oof))
+        key = "joint" if self.use_target else "marginal"
+        self.diagnostics = {
+            f"disc/{key}_heldout_logloss": float(held),
+            f"disc/{key}_memorisation": _gauge(ens.in_fold(per_member, 0), oof, is_e_d),
+        }
+        self._ens = ens
+        self._fits += 1
+        return oof
+
+    def _all_logits(self, ctx: FitContext, ens: _FoldEnsemble) -> Tensor:
+        members = ens.net.members
+
+        def chunk(b: dict[str, Any]) -> Tensor:
+            x = ctx.encode(b[ctx.input_key].to(ctx.device)).float().reshape(len(b[ctx.input_key]), -1)
+            y = torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+            z = self._z(ctx, x.unsqueeze(0), y.unsqueeze(0)).expand(members, -1, -1)
+            return ens.net(z).squeeze(-1).T
+
+        return ctx.over_union(chunk, max(1, ctx.inference_batch_size // members), members).T
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "net": None if self._ens is None else self._ens.net.state_dict()}
+
+
+class ConditionalRatio(RatioEstimator):
+    """``log w = log[d_E(x,y)/d_U(x,y)] − (1 − α) · log[d_E(x)/d_U(x)]``, both cross-fitted.
+
+    With ``marginal_power`` α = 0 this is the conditional ratio ``π_E(y|x) / π_U(y|x)``: *is this
+    the expert's action, here?* With α = 1 it is the joint ratio. A trusted set of one trajectory
+    covers a narrow slice of the expert's states, so the joint ratio reweights *states* towards
+    that slice and drops clean data; dividing out the state ratio keeps them.
+
+    Args:
+        marginal_power: α in ``[0, 1]``.
+        max_log_ratio: the joint/marginal quotient of two noisy estimates is capped at this
+            log value before it is returned (``log 20`` by default).
+        **kwargs: passed to both :class:`CrossFitDiscriminator` s (folds, steps, ...).
+    """
+
+    name = "conditional"
+
+    def __init__(self, marginal_power: float = 0.0, max_log_ratio: float = math.log(20.0), **kwargs: Any) -> None:
+        super().__init__()
+        if not 0.0 <= marginal_power <= 1.0:
+            raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
+        self.marginal_power, self.max_log_ratio = marginal_power, max_log_ratio
+        self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
+        self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        lj = self.joint.fit(ctx)
+        lm = self.marginal.fit(ctx) if self.marginal_power < 1 else torch.zeros_like(lj)
+        self.diagnostics = {**self.joint.diagnostics, **self.marginal.diagnostics}
+        self._fits += 1
+        return (lj - (1 - self.marginal_power) * lm).clamp(max=self.max_log_ratio)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "joint": self.joint.state_dict(), "marginal": self.marginal.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.joint.load_state_dict(state.get("joint", {}))
+        self.marginal.load_state_dict(state.get("marginal", {}))
+
+
+class FactorisedClassifierRatio(RatioEstimator):
+    """``log w = log p_E(y|x) − log p_U(y|x) [+ α · log d_E(x)/d_U(x)]`` from cross-fitted classifier heads.
+
+    Round 0 fits, for every fold ``k`` at once, a classifier ``p_E`` on the trusted samples outside
+    fold ``k`` and a classifier ``p_U`` on all union samples outside it. Each refinement round
+    refits ``p_E`` on the union outside fold ``k``, drawn ∝ the previous round's weights (trusted
+    samples at weight 1, weights below ``select_below`` dropped): with more clean data ``p_E``
+    knows the clean labels better, and the ratio sharpens. A refinement round's sampling weights
+    come from members that saw the other folds, so from round 1 on a sample's weight depends on
+    its own fold only through the *other* samples' weights (never through a model fitted on it).
+    The round kept is the one whose ``p_E``
+    predicts the **held-out trusted labels** best (out-of-fold log-loss): chosen from trusted data
+    alone, with no corruption flag or reward.
+
+    Args:
+        folds: number of folds ``K``.
+        steps: Adam steps of round 0 (both head groups at once).
+        refine_steps: Adam steps of each refinement round.
+        rounds: at most this many refinement rounds (0: the plain factorised ratio).
+        batch_size: samples per head per step.
+        hidden_sizes, lr, weight_decay: the heads' MLP and Adam.
+        select_below: refinement trains ``p_E`` only on samples whose ratio is at least this.
+        clip: cap on the ratio used as a refinement sampling weight.
+        marginal_power: α; > 0 multiplies in a cross-fitted ``x``-only ratio to that power
+            (0 when trusted and supplementary inputs share one distribution).
+        calibrate: temperature-scale each head group on held-out data (``p_E`` on the trusted
+            samples' out-of-fold log-loss, ``p_U`` on the union's): heads fitted to zero
+            training loss are overconfident, which turns every hard clean sample into a
+            "contradiction" and drops it.
+        marginal: keyword arguments of that marginal :class:`CrossFitDiscriminator`.
+    """
+
+    name = "factorised"
+
+    def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 64,
+                 hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
+                 select_below: float = 0.5, clip: float = 10.0, marginal_power: float = 0.0,
+                 calibrate: bool = True, marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
+        super().__init__()
+        _check_common(folds, steps, batch_size)
+        if rounds < 0 or refine_steps < 1:
+            raise ValueError(f"`rounds` should be >= 0 and `refine_steps` >= 1, got {rounds} and {refine_steps}")
+        if not 0.0 <= marginal_power <= 1.0:
+            raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
+        self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
+        self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
+        self.select_below, self.clip, self.marginal_power = select_below, clip, marginal_power
+        self.calibrate = calibrate
+        self.temperatures = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+        self.marginal = CrossFitDiscriminator(use_target=False, **(marginal or {}))
+        self.round_logloss: list[float] = []
+
+    def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, weights: Sequence[Tensor], steps: int) -> None:
+        assert ctx.num_classes is not None
+        for _ in range(steps):
+            idx = ens.draw(weights, self.batch_size, ens.generator(ens.steps_done))
+            x, y = _batch(ctx, idx)
+            logits = ens.net(x)
+            ens.step(nn.functional.cross_entropy(logits.reshape(-1, ctx.num_classes), y.reshape(-1).long()))
+
+    def _log_probs(self, ens: _FoldEnsemble, ctx: FitContext) -> Tensor:
+        """``[M, n, len(temperatures)]``: every member's ``log p(y|x)`` at every temperature."""
+        temps = torch.tensor(self.temperatures, device=ctx.device)
+        m, t = ens.net.members, len(temps)
+
+        def lp(b: dict[str, Any]) -> Tensor:
+            x = ctx.encode(b[ctx.input_key].to(ctx.device)).float().reshape(len(b[ctx.input_key]), -1)
+            out = ens.net(x.unsqueeze(0).expand(m, *x.shape))
+            y = torch.as_tensor(b[ctx.target_key]).to(out.device).reshape(-1).long()
+            scaled = torch.log_softmax(out.unsqueeze(-2) / temps[:, None], -1)  # [M, B, T, C]
+            idx = y.view(1, -1, 1, 1).expand(m, -1, t, 1)
+            return scaled.gather(-1, idx).squeeze(-1).reshape(m, -1, t).permute(1, 0, 2).reshape(-1, m * t)
+
+        flat = ctx.over_union(lp, max(1, ctx.inference_batch_size // m), m * t)  # [n, M·T]
+        return flat.reshape(-1, m, t).permute(1, 0, 2)
+
+    def _calibrated(self, ens: _FoldEnsemble, lp: Tensor, group: int, on: Tensor) -> tuple[Tensor, float]:
+        """Group ``group``'s out-of-fold ``log p(y|x)`` at the temperature with the lowest held-out
+        log-loss on the samples ``on`` (trusted samples for p_E, the union for p_U)."""
+        oof = torch.stack([ens.out_of_fold(lp[..., j], group) for j in range(lp.shape[-1])], -1)  # [n, T]
+        losses = -oof[on].mean(0)
+        j = int(losses.argmin()) if self.calibrate else self.temperatures.index(1.0)
+        return oof[:, j], self.temperatures[j]
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        if ctx.num_classes is None:
+            raise ValueError("estimator='factorised' needs discrete targets (target_embedding='onehot' or "
+                             "'random_projection', or `num_classes`); for continuous actions use 'conditional'")  # fmt: skip
+        folds = _trusted_count(ctx, self.folds)
+        is_e = ctx.union.is_expert
+        x0, _ = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
+        base = self._fits * 16
+        heads = _FoldEnsemble(ctx, folds, 2, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
+                              self.weight_decay, tag=base + 3)  # fmt: skip
+        self._fit_heads(ctx, heads, [is_e.float(), torch.ones(len(is_e))], self.steps)
+        lp = self._log_probs(heads, ctx)
+        is_e_d = is_e.to(lp.device)
+        lp_e, t_e = self._calibrated(heads, lp, 0, is_e_d)
+        lp_u, t_u = self._calibrated(heads, lp, 1, torch.ones_like(is_e_d))
+        one = self.temperatures.index(1.0)
+        gauge = _gauge(heads.in_fold(lp[..., one], 0) - heads.in_fold(lp[..., one], 1),
+                       heads.out_of_fold(lp[..., one], 0) - heads.out_of_fold(lp[..., one], 1), is_e_d)  # fmt: skip
+        temps = [t_e]
+        best_logr, best_loss = lp_e - lp_u, float(-lp_e[is_e_d].mean())
+        self.round_logloss = [best_loss]
+        logr = best_logr
+        for r in range(self.rounds):
+            w = logr.exp().clamp(max=self.clip)
+            w = torch.where(w >= self.select_below, w, torch.zeros_like(w))
+            w = torch.where(is_e_d, torch.ones_like(w), w).cpu()
+            refit = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
+                                  self.weight_decay, tag=base + 4 + r)  # fmt: skip
+            refit.split = heads.split  # same folds: a sample's p_E and p_U never saw it
+            self._fit_heads(ctx, refit, [w], self.refine_steps)
+            lp_e, t_r = self._calibrated(refit, self._log_probs(refit, ctx), 0, is_e_d)
+            temps.append(t_r)
+            logr = lp_e - lp_u
+            loss = float(-lp_e[is_e_d].mean())
+            self.round_logloss.append(loss)
+            if loss < best_loss:
+                best_logr, best_loss = logr, loss
+        self.diagnostics = {
+            "disc/heldout_trusted_logloss": best_loss,
+            "disc/rounds_kept": float(self.round_logloss.index(best_loss)),
+            "disc/memorisation": gauge,
+            "disc/temperature_expert": temps[self.round_logloss.index(best_loss)],
+            "disc/temperature_union": t_u,
+        }
+        if self.marginal_power > 0:
+            best_logr = best_logr + self.marginal_power * self.marginal.fit(ctx)
+            self.diagnostics |= self.marginal.diagnostics
+        self._fits += 1
+        return best_logr
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "round_logloss": list(self.round_logloss)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.round_logloss = list(state.get("round_logloss", []))
+
+
+def _check_common(folds: int, steps: int, batch_size: int) -> None:
+    if folds < 2:
+        raise ValueError(f"`folds` should be >= 2 (cross-fitting), got {folds}")
+    if steps < 1:
+        raise ValueError(f"`steps` should be >= 1, got {steps}")
+    if batch_size < 1:
+        raise ValueError(f"`batch_size` should be >= 1, got {batch_size}")
+
+
+ESTIMATORS = ("paper", "crossfit", "conditional", "factorised")
+
+
+def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
+    """An estimator by name: ``"crossfit"``, ``"conditional"`` or ``"factorised"`` (``"paper"``
+    is the callback's own in-sample discriminator and has no object).
+
+    Example:
+        >>> make_estimator("conditional", folds=3).name
+        'conditional'
+    """
+    if name == "crossfit":
+        return CrossFitDiscriminator(**kwargs)
+    if name == "conditional":
+        return ConditionalRatio(**kwargs)
+    if name == "factorised":
+        return FactorisedClassifierRatio(**kwargs)
+    raise ValueError(f"`estimator` should be one of {ESTIMATORS} or a RatioEstimator, got {name!r}")

@@ -1,0 +1,218 @@
+"""Cross-fitted ratio estimators: out-of-fold honesty, a known ratio, resume and errors."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from helpers import TinyClassifier, label_noise_problem, quiet_trainer
+from lightning.pytorch.callbacks import ModelCheckpoint
+from torch.utils.data import DataLoader
+
+from lightning_iswbc import DiscriminatorCallback, batch_collate, make_union, weighted_mean
+from lightning_iswbc.estimators import (
+    ConditionalRatio,
+    CrossFitDiscriminator,
+    EnsembleMLP,
+    FactorisedClassifierRatio,
+    FoldSplit,
+)
+
+
+class NullLearner(L.LightningModule):
+    """Trains nothing: the tests look at the weights the callback fits before training."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.p = torch.nn.Parameter(torch.zeros(1))
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        return weighted_mean(self.p.expand(len(batch["index"])) ** 2, batch)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.SGD(self.parameters(), lr=0.0)
+
+
+def fit_weights(expert: dict, supp: dict, estimator, bad=None, **kw) -> DiscriminatorCallback:  # type: ignore[no-untyped-def]
+    union = make_union(expert, supp, is_corrupted=bad)
+    cb = DiscriminatorCallback(expert, union, estimator=estimator, **kw)
+    trainer = quiet_trainer(max_epochs=1, limit_train_batches=1, callbacks=[cb])
+    trainer.fit(NullLearner(), DataLoader(union, batch_size=32, collate_fn=batch_collate))
+    return cb
+
+
+def test_fold_split_is_balanced_and_draws_only_outside_the_fold() -> None:
+    split = FoldSplit(103, folds=5, seed=1)
+    assert sorted(torch.bincount(split.fold).tolist()) == [20, 20, 21, 21, 21]
+    w = torch.rand(103, generator=torch.Generator().manual_seed(0))
+    w[::7] = 0
+    idx = split.draw_outside(torch.arange(5), 2000, w, torch.Generator().manual_seed(2))
+    for k in range(5):
+        assert (split.fold[idx[k]] != k).all()
+        assert (w[idx[k]] > 0).all()  # zero-weight samples are never drawn
+    # Draws follow the weights: counts are proportional to w over the allowed samples.
+    counts = torch.bincount(idx[0], minlength=103).double()
+    allowed = split.fold != 0
+    expected = w.double() * allowed / (w.double() * allowed).sum() * 2000
+    assert float(torch.corrcoef(torch.stack([counts[allowed], expected[allowed]]))[0, 1]) > 0.9
+
+
+def test_fold_split_errors_name_the_fix() -> None:
+    with pytest.raises(ValueError, match="`folds` >= 2"):
+        FoldSplit(10, folds=1, seed=0)
+    with pytest.raises(ValueError, match="lower `folds`"):
+        FoldSplit(3, folds=5, seed=0)
+    split = FoldSplit(10, folds=2, seed=0)
+    only_fold0 = (split.fold == 0).double()
+    with pytest.raises(ValueError, match="too few trusted samples"):
+        split.draw_outside(torch.tensor([0]), 3, only_fold0, torch.Generator())
+
+
+def test_ensemble_members_are_independent() -> None:
+    net = EnsembleMLP(3, 4, (8,), 1)
+    x = torch.randn(3, 5, 4)
+    y = net(x)
+    x2 = x.clone()
+    x2[1] += 10  # member 1's input only
+    y2 = net(x2)
+    assert torch.equal(y[0], y2[0]) and torch.equal(y[2], y2[2]) and not torch.equal(y[1], y2[1])
+
+
+@pytest.mark.parametrize("name", ["crossfit", "factorised"])
+def test_out_of_fold_weights_do_not_depend_on_their_own_fold(name: str) -> None:
+    expert, supp, bad = label_noise_problem(n_e=40, n_s=200)
+
+    def estimator():  # type: ignore[no-untyped-def]
+        if name == "crossfit":
+            return CrossFitDiscriminator(folds=4, steps=60, batch_size=32, hidden_sizes=(16,))
+        # Calibration fits one temperature per head group on every fold's held-out predictions:
+        # the only quantity shared across folds, switched off here.
+        return FactorisedClassifierRatio(folds=4, steps=60, rounds=0, batch_size=32, hidden_sizes=(16,), calibrate=False)
+
+    cb = fit_weights(expert, supp, estimator(), target_embedding="onehot", num_classes=2)
+    split = FoldSplit(240, folds=4, seed=cb.seed + 7919 * (1 if name == "crossfit" else 3))
+    fold0 = split.fold == 0
+    # Change the labels of fold 0's supplementary samples: only fold 0's own members saw them
+    # as input, and member 0, the one that weights fold 0, never trained on them.
+    supp2 = {k: v.clone() for k, v in supp.items()}
+    changed = fold0[40:]
+    supp2["action"][changed] = 1 - supp2["action"][changed]
+    cb2 = fit_weights(expert, supp2, estimator(), target_embedding="onehot", num_classes=2)
+    w1, w2 = cb.weights, cb2.weights
+    assert w1 is not None and w2 is not None
+    # Weights of the unchanged samples of fold 0 come from the same member 0: unchanged.
+    keep = fold0.clone()
+    keep[40:] &= ~changed
+    assert keep.sum() > 0
+    torch.testing.assert_close(w1[keep], w2[keep], rtol=1e-5, atol=1e-6)
+    # Every other fold's member trained on the changed samples: their weights moved.
+    assert not torch.allclose(w1[~fold0], w2[~fold0])
+
+
+def test_trusted_points_get_their_true_ratio_with_a_small_trusted_set() -> None:
+    # Expert (x, y) ~ N(0, I_2); supplementary ~ N((1.5, 1.5), I_2); 40 trusted, 800 others.
+    g = torch.Generator().manual_seed(0)
+    n_e, n_s = 40, 800
+    ze, zs = torch.randn(n_e, 2, generator=g), torch.randn(n_s, 2, generator=g) + 1.5
+    expert = {"obs": ze[:, :1], "action": ze[:, 1:]}
+    supp = {"obs": zs[:, :1], "action": zs[:, 1:]}
+    union_z = torch.cat([ze, zs]).double()
+
+    def log_n(z: torch.Tensor, mu: float) -> torch.Tensor:
+        return -0.5 * ((z - mu) ** 2).sum(1)
+
+    d_e, d_s = log_n(union_z, 0.0).exp(), log_n(union_z, 1.5).exp()
+    true = d_e / ((n_e * d_e + n_s * d_s) / (n_e + n_s))
+    est = CrossFitDiscriminator(folds=5, steps=600, batch_size=128, hidden_sizes=(32, 32), weight_decay=1e-3)
+    cb = fit_weights(expert, supp, est, target_embedding="identity")
+    w = cb.weights
+    assert w is not None
+    ratio = float(w[:n_e].mean() / true[:n_e].mean())
+    assert 0.75 <= ratio <= 1.25, ratio
+    # The paper's in-sample discriminator, same budget, inflates the trusted points' weights.
+    paper = fit_weights(expert, supp, "paper", target_embedding="identity", schedule="pretrain", pretrain_steps=3000,
+                        hidden_sizes=(32, 32), batch_size=128, optimizer_kwargs={"lr": 3e-3})
+    wp = paper.weights
+    assert wp is not None
+    assert float(wp[:n_e].mean() / true[:n_e].mean()) > 1.25 * ratio
+
+
+def test_factorised_finds_label_noise_and_reports_honest_diagnostics() -> None:
+    expert, supp, bad = label_noise_problem(n_e=40, n_s=400)
+    est = FactorisedClassifierRatio(folds=4, steps=150, refine_steps=150, rounds=1, batch_size=32, hidden_sizes=(16,))
+    cb = fit_weights(expert, supp, est, bad=bad, target_embedding="onehot", num_classes=2)
+    m = cb.weight_metrics()
+    assert m["weights/auc_clean_vs_corrupted"] > 0.9
+    d = est.diagnostics
+    assert set(d) == {"disc/heldout_trusted_logloss", "disc/rounds_kept", "disc/memorisation", "disc/temperature_expert",
+                      "disc/temperature_union"}
+    assert math.isfinite(d["disc/heldout_trusted_logloss"]) and d["disc/rounds_kept"] in (0.0, 1.0)
+    assert len(est.round_logloss) == 2
+
+
+def test_conditional_ratio_divides_out_the_state_ratio() -> None:
+    # Actions are the same function of the state in both sets; only the states differ.
+    g = torch.Generator().manual_seed(1)
+    se, ss = torch.randn(60, 2, generator=g), torch.randn(600, 2, generator=g) + 1.0
+    expert, supp = {"obs": se, "action": se.sum(1, keepdim=True)}, {"obs": ss, "action": ss.sum(1, keepdim=True)}
+    kw = dict(folds=4, steps=300, batch_size=64, hidden_sizes=(32,))
+    joint = fit_weights(expert, supp, CrossFitDiscriminator(**kw), target_embedding="identity").weights
+    cond = fit_weights(expert, supp, ConditionalRatio(**kw), target_embedding="identity").weights
+    assert joint is not None and cond is not None
+    # The joint ratio follows the states; the conditional one is flat (up to estimation noise).
+    assert float(joint.log().std()) > 2 * float(cond.log().std())
+
+
+def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None):  # type: ignore[no-untyped-def]
+    expert, supp, bad = label_noise_problem()
+    union = make_union(expert, supp, is_corrupted=bad)
+    est = FactorisedClassifierRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator=est, schedule=schedule,
+                               refresh_every_n_epochs=2)  # fmt: skip
+    model = TinyClassifier()
+    loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, shuffle=False)
+    trainer = quiet_trainer(max_epochs=epochs, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
+                            enable_checkpointing=True)  # fmt: skip
+    trainer.fit(model, loader, ckpt_path=ckpt)
+    return cb, model
+
+
+@pytest.mark.parametrize("schedule", ["pretrain", "refresh"])
+def test_estimator_resume_is_exact(tmp_path: Path, schedule: str) -> None:
+    cb_full, model_full = run_resumable(tmp_path / "full", 4, schedule)
+    run_resumable(tmp_path / "part", 3, schedule)
+    cb_res, model_res = run_resumable(tmp_path / "res", 4, schedule, ckpt=tmp_path / "part" / "last.ckpt")
+    assert cb_full.weights is not None and cb_res.weights is not None
+    assert torch.equal(cb_full.weights, cb_res.weights)
+    assert cb_res._num_fits == cb_full._num_fits == (1 if schedule == "pretrain" else 3)
+    for a, b in zip(model_full.parameters(), model_res.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_estimator_options_are_checked() -> None:
+    expert, supp, _ = label_noise_problem(n_e=8, n_s=16)
+    union = make_union(expert, supp)
+    with pytest.raises(ValueError, match="configure the paper's in-sample discriminator"):
+        DiscriminatorCallback(expert, union, estimator="factorised", gradient_penalty="points")
+    with pytest.raises(ValueError, match="should be one of"):
+        DiscriminatorCallback(expert, union, estimator="magic")
+    with pytest.raises(ValueError, match="from the same expert set"):
+        DiscriminatorCallback({k: v[:4] for k, v in expert.items()}, union, estimator="crossfit")
+    with pytest.warns(UserWarning, match="so estimator='paper' is used"):
+        cb = DiscriminatorCallback(expert, union, schedule="pretrain", pretrain_steps=5)
+    assert cb.estimator == "paper"
+    assert DiscriminatorCallback(expert, union, schedule="joint").estimator == "paper"
+    assert DiscriminatorCallback(expert, union, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
+    assert DiscriminatorCallback(expert, union).estimator.name == "conditional"  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="`marginal_power` should be in"):
+        ConditionalRatio(marginal_power=2.0)
+
+
+def test_factorised_on_continuous_targets_says_what_to_use() -> None:
+    g = torch.Generator().manual_seed(0)
+    expert = {"obs": torch.randn(8, 2, generator=g), "action": torch.randn(8, 1, generator=g)}
+    with pytest.raises(ValueError, match="use 'conditional'"):
+        fit_weights(expert, expert, FactorisedClassifierRatio(folds=2, steps=2), target_embedding="identity")
