@@ -287,6 +287,15 @@ class CrossFitDiscriminator(RatioEstimator):
         lr, weight_decay: Adam's.
         use_target: ``True`` for ``c(x, y)`` (joint ratio); ``False`` for ``c(x)``, the marginal
             ratio ``d_E(x) / d_U(x)``.
+        early_stopping: every ``check_every`` steps, score each member on its own held-out fold
+            (ROC AUC of its trusted samples against up to ``holdout_size`` of its union samples)
+            and keep the ensemble at the step where the members' mean held-out AUC was highest:
+            the number of steps is chosen on held-out data, since a few dozen trusted samples
+            otherwise let the discriminator memorise them.
+        check_every, holdout_size: see ``early_stopping``.
+        calibrate: Platt-scale the out-of-fold logits (``a · logit + b``, fitted on the
+            balanced held-out cross-entropy the discriminator is trained with), so the weights'
+            scale is honest even when the ranking was found by an overconfident network.
 
     Example:
         >>> est = CrossFitDiscriminator(folds=3, steps=10, batch_size=8, hidden_sizes=(8,))
@@ -297,9 +306,14 @@ class CrossFitDiscriminator(RatioEstimator):
     name = "crossfit"
 
     def __init__(self, folds: int = 5, steps: int = 1000, batch_size: int = 256, hidden_sizes: Sequence[int] = (256, 256),
-                 lr: float = 1e-3, weight_decay: float = 1e-4, use_target: bool = True) -> None:  # fmt: skip
+                 lr: float = 1e-3, weight_decay: float = 1e-4, use_target: bool = True, early_stopping: bool = False,
+                 check_every: int = 50, holdout_size: int = 2048, calibrate: bool = False) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
+        if check_every < 1 or holdout_size < 1:
+            raise ValueError(f"`check_every` and `holdout_size` should be >= 1, got {check_every} and {holdout_size}")
+        self.early_stopping, self.check_every, self.holdout_size = early_stopping, check_every, holdout_size
+        self.calibrate = calibrate
         self.folds, self.steps, self.batch_size = folds, steps, batch_size
         self.hidden_sizes, self.lr, self.weight_decay = tuple(hidden_sizes), lr, weight_decay
         self.use_target = use_target
@@ -321,17 +335,40 @@ class CrossFitDiscriminator(RatioEstimator):
                             self.weight_decay, tag=self._fits * 4 + (1 if self.use_target else 2))  # fmt: skip
         trusted, ones = is_e.float(), torch.ones(len(is_e))
         bce = nn.functional.binary_cross_entropy_with_logits
-        for s in range(self.steps):
+        held_e, held_u = self._holdout(ens, is_e)
+        best_loss = torch.full((ens.net.members,), float("inf"), device=ctx.device)
+        best = [p.detach().clone() for p in ens.net.parameters()]
+        best_step = torch.zeros(ens.net.members)
+        for s in range(self.steps + 1):
+            if self.early_stopping and (s % self.check_every == 0 or s == self.steps):
+                with torch.no_grad():
+                    loss_m = -self._heldout_auc(ctx, ens, held_e, held_u)
+                # One stopping step for all members, by their mean held-out AUC: a fold holds only
+                # a handful of trusted samples, too few to stop each member on its own.
+                loss_m = loss_m.mean().expand_as(loss_m)
+                better = loss_m < best_loss
+                best_loss = torch.where(better, loss_m, best_loss)
+                best_step[better.cpu()] = s
+                for b, p in zip(best, ens.net.parameters()):
+                    b[better] = p.detach()[better]
+            if s == self.steps:
+                break
             g = ens.generator(s)
             ie, iu = ens.draw([trusted], self.batch_size, g), ens.draw([ones], self.batch_size, g)
             (xe, ye), (xu, yu) = _batch(ctx, ie), _batch(ctx, iu)
             le, lu = ens.net(self._z(ctx, xe, ye)).squeeze(-1), ens.net(self._z(ctx, xu, yu)).squeeze(-1)
             loss = bce(le, torch.ones_like(le)) + bce(lu, torch.zeros_like(lu))
             ens.step(loss)
+        if self.early_stopping:  # each member at the step where its held-out loss was lowest
+            with torch.no_grad():
+                for b, p in zip(best, ens.net.parameters()):
+                    p.copy_(b)
 
         per_member = self._all_logits(ctx, ens)
         oof = ens.out_of_fold(per_member, 0)
         is_e_d = is_e.to(oof.device)
+        scale, shift = _platt(oof, is_e_d) if self.calibrate else (1.0, 0.0)
+        oof = scale * oof + shift
         # Held-out discriminator log-loss: the binary cross-entropy of out-of-fold logits.
         held = bce(oof[is_e_d], torch.ones_like(oof[is_e_d])) + bce(oof, torch.zeros_like(oof))
         key = "joint" if self.use_target else "marginal"
@@ -339,9 +376,40 @@ class CrossFitDiscriminator(RatioEstimator):
             f"disc/{key}_heldout_logloss": float(held),
             f"disc/{key}_memorisation": _gauge(ens.in_fold(per_member, 0), oof, is_e_d),
         }
+        if self.early_stopping:
+            self.diagnostics[f"disc/{key}_steps_kept"] = float(best_step.mean())
+            self.diagnostics[f"disc/{key}_heldout_auc"] = float(-best_loss.mean())
+        if self.calibrate:
+            self.diagnostics[f"disc/{key}_calibration_scale"] = scale
         self._ens = ens
         self._fits += 1
         return oof
+
+    def _holdout(self, ens: _FoldEnsemble, is_e: Tensor) -> tuple[Tensor, Tensor]:
+        """Member ``k``'s held-out samples, from fold ``k``: ``[M, T]`` trusted and ``[M, H]`` union
+        indices (rows padded by repetition), fixed for the whole fit."""
+        g = torch.Generator().manual_seed(ens.ctx.seed + 31 * ens.tag)
+        rows_e, rows_u = [], []
+        for k in range(ens.folds):
+            idx = ens.split.order[ens.split.starts[k] : ens.split.starts[k + 1]]
+            rows_e.append(idx[is_e[idx]])
+            rows_u.append(idx[torch.randperm(len(idx), generator=g)[: self.holdout_size]])
+
+        def pad(rows: list[Tensor]) -> Tensor:
+            width = max(len(r) for r in rows)
+            return torch.stack([r.repeat(-(-width // len(r)))[:width] for r in rows])
+
+        return pad(rows_e), pad(rows_u)
+
+    def _heldout_auc(self, ctx: FitContext, ens: _FoldEnsemble, held_e: Tensor, held_u: Tensor) -> Tensor:
+        """Per-member ROC AUC of its own held-out trusted samples against its held-out union samples: ``[M]``.
+        Rank-based, so a member that ranks well but is overconfident is not stopped early; the
+        scale is fixed afterwards by calibration."""
+        (xe, ye), (xu, yu) = _batch(ctx, held_e), _batch(ctx, held_u)
+        le, lu = ens.net(self._z(ctx, xe, ye)).squeeze(-1), ens.net(self._z(ctx, xu, yu)).squeeze(-1)
+        # P(l_e > l_u) + 0.5 P(tie), per member, by comparing every pair (folds hold few trusted samples).
+        diff = le.unsqueeze(2) - lu.unsqueeze(1)
+        return ((diff > 0).float() + 0.5 * (diff == 0).float()).mean((1, 2))
 
     def _all_logits(self, ctx: FitContext, ens: _FoldEnsemble) -> Tensor:
         members = ens.net.members
@@ -436,7 +504,7 @@ class FactorisedClassifierRatio(RatioEstimator):
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 64,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
                  select_below: float = 0.5, clip: float = 10.0, marginal_power: float = 0.0,
-                 calibrate: bool = True, marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
+                 calibrate: bool = False, marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
@@ -539,6 +607,25 @@ class FactorisedClassifierRatio(RatioEstimator):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.round_logloss = list(state.get("round_logloss", []))
+
+
+def _platt(logits: Tensor, is_e: Tensor) -> tuple[float, float]:
+    """``(a, b)`` minimising the balanced cross-entropy of ``a · logits + b`` (trusted 1 vs union 0)."""
+    bce = nn.functional.binary_cross_entropy_with_logits
+    le, lu = logits[is_e].double().detach(), logits.double().detach()
+    ab = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([ab], lr=0.5, max_iter=100, line_search_fn="strong_wolfe")
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        loss = bce(ab[0] * le + ab[1], torch.ones_like(le)) + bce(ab[0] * lu + ab[1], torch.zeros_like(lu))
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    a, b = (float(v) for v in ab.detach())
+    return max(a, 0.0), b  # a negative scale would rank trusted samples last: use the shift alone
 
 
 def _check_common(folds: int, steps: int, batch_size: int) -> None:

@@ -126,7 +126,7 @@ def test_trusted_points_get_their_true_ratio_with_a_small_trusted_set() -> None:
 
     d_e, d_s = log_n(union_z, 0.0).exp(), log_n(union_z, 1.5).exp()
     true = d_e / ((n_e * d_e + n_s * d_s) / (n_e + n_s))
-    est = CrossFitDiscriminator(folds=5, steps=600, batch_size=128, hidden_sizes=(32, 32), weight_decay=1e-3)
+    est = CrossFitDiscriminator(batch_size=128)  # the defaults: 256-256, at most 1000 steps, early stopping
     cb = fit_weights(expert, supp, est, target_embedding="identity")
     w = cb.weights
     assert w is not None
@@ -216,3 +216,19 @@ def test_factorised_on_continuous_targets_says_what_to_use() -> None:
     expert = {"obs": torch.randn(8, 2, generator=g), "action": torch.randn(8, 1, generator=g)}
     with pytest.raises(ValueError, match="use 'conditional'"):
         fit_weights(expert, expert, FactorisedClassifierRatio(folds=2, steps=2), target_embedding="identity")
+
+
+def test_early_stopping_keeps_the_step_with_the_best_heldout_auc() -> None:
+    # Trusted and supplementary samples from one distribution: there is nothing to learn, and a
+    # discriminator that trains on must memorise. Early stopping keeps it near its start.
+    g = torch.Generator().manual_seed(3)
+    z = torch.randn(640, 3, generator=g)
+    expert, supp = {"obs": z[:40, :2], "action": z[:40, 2:]}, {"obs": z[40:, :2], "action": z[40:, 2:]}
+    kw = dict(folds=4, steps=400, batch_size=64, hidden_sizes=(64, 64), check_every=50)
+    stopped = CrossFitDiscriminator(early_stopping=True, **kw)
+    w_stop = fit_weights(expert, supp, stopped, target_embedding="identity").weights
+    w_full = fit_weights(expert, supp, CrossFitDiscriminator(**kw), target_embedding="identity").weights
+    assert w_stop is not None and w_full is not None
+    assert set(stopped.diagnostics) >= {"disc/joint_steps_kept", "disc/joint_heldout_auc"}
+    assert stopped.diagnostics["disc/joint_steps_kept"] < 400
+    assert float(w_stop.log().std()) < float(w_full.log().std())  # closer to the true, flat ratio

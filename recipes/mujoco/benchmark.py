@@ -214,7 +214,7 @@ def plots(out: Path, results: list[dict[str, Any]]) -> None:
     # One panel per (env, setting): ISW-BC's lowest seed (another weighting method where
     # ISW-BC did not run).
     first: dict[tuple, dict] = {}
-    for r in sorted(results, key=lambda r: (r["method"] != "iswbc", r["seed"])):
+    for r in sorted(results, key=lambda r: (not r["method"].startswith("iswbc"), r["method"], r["seed"])):
         if "weights" in r:
             first.setdefault((r["env"], r["setting"]), r)
     weighted = [first[k] for k in sorted(first)]

@@ -5,7 +5,9 @@ Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
 - ``bc``: the (scarce) expert data only;
 - ``nbcu``: the union, every weight 1;
 - ``iswbc``: the union with :class:`~lightning_iswbc.DiscriminatorCallback`, joint schedule,
-  interpolate gradient penalty (the published MuJoCo protocol);
+  interpolate gradient penalty (the published MuJoCo protocol, ``estimator="paper"``);
+- ``iswbc_xfit``: the union with the callback's default estimator (for continuous actions the
+  cross-fitted conditional ratio π_E(a|s)/π_U(a|s), fitted before training);
 - ``oracle``: BC on the expert data plus the clean part of the supplementary data;
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
   ``DWBCCallback``.
@@ -41,7 +43,7 @@ from recipes.mujoco.data import OfflineData, ensure_minari, load_hdf5, load_mina
 from recipes.mujoco.experts import EXPERT_DIR, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
 
-METHODS = ("bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_xfit", "oracle", "demodice", "dwbc")
 
 
 @dataclass
@@ -158,6 +160,8 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
                     **cfg.extra,
                 )
             )
+        elif cfg.method == "iswbc_xfit":
+            callbacks.append(DiscriminatorCallback(data.expert, train_set, seed=cfg.seed, **cfg.extra))
         elif cfg.method == "demodice":
             # Cost network BCE + interpolate GP 0.1, ν with γ = 0.99 and α = 0 (published).
             callbacks.append(DemoDICECallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
