@@ -438,22 +438,30 @@ class ConditionalRatio(RatioEstimator):
         marginal_power: α in ``[0, 1]``.
         max_log_ratio: the joint/marginal quotient of two noisy estimates is capped at this
             log value before it is returned (``log 20`` by default).
+        marginal_floor: divide by the state ratio only down to this value (0: everywhere). Far
+            from the trusted states both ratios vanish and their quotient is noise: a random
+            policy's states then get the weights of expert ones.
         **kwargs: passed to both :class:`CrossFitDiscriminator` s (folds, steps, ...).
     """
 
     name = "conditional"
 
-    def __init__(self, marginal_power: float = 0.0, max_log_ratio: float = math.log(20.0), **kwargs: Any) -> None:
+    def __init__(self, marginal_power: float = 0.0, max_log_ratio: float = math.log(20.0), marginal_floor: float = 0.0,
+                 **kwargs: Any) -> None:  # fmt: skip
         super().__init__()
         if not 0.0 <= marginal_power <= 1.0:
             raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
-        self.marginal_power, self.max_log_ratio = marginal_power, max_log_ratio
+        if marginal_floor < 0:
+            raise ValueError(f"`marginal_floor` should be >= 0, got {marginal_floor}")
+        self.marginal_power, self.max_log_ratio, self.marginal_floor = marginal_power, max_log_ratio, marginal_floor
         self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
         self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
 
     def fit(self, ctx: FitContext) -> Tensor:
         lj = self.joint.fit(ctx)
         lm = self.marginal.fit(ctx) if self.marginal_power < 1 else torch.zeros_like(lj)
+        if self.marginal_floor > 0:
+            lm = lm.clamp(min=math.log(self.marginal_floor))
         self.diagnostics = {**self.joint.diagnostics, **self.marginal.diagnostics}
         self._fits += 1
         return (lj - (1 - self.marginal_power) * lm).clamp(max=self.max_log_ratio)

@@ -12,6 +12,8 @@ Run::
     python -m recipes.weights --data digits:symmetric:0.4,digits:pairflip:0.6 --seeds 0,1,2
     python -m recipes.weights --data mujoco:Hopper-v5:noisy_expert --estimators paper,crossfit,conditional
 
+An estimator may carry keyword arguments: ``conditional@marginal_floor=0.1@folds=3``.
+
 Data: ``digits:KIND:RATE`` (the main job's data) or ``mujoco:ENV:SETTING`` (the MuJoCo recipe's,
 built from the committed experts; needs the ``mujoco`` extra). ``paper`` is the in-sample
 discriminator fitted for ``--paper-steps`` steps before training (its ``pretrain`` schedule).
@@ -32,6 +34,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import DiscriminatorCallback, batch_collate, make_union, weighted_mean
+from lightning_iswbc.estimators import make_estimator
 
 ESTIMATORS = ("paper", "crossfit", "conditional", "factorised")
 COLUMNS = ("ess", "mean_w_trusted", "mean_w_clean", "mean_w_corrupted", "auc_clean_vs_corrupted", "memorisation",
@@ -80,7 +83,9 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
                                    pretrain_steps=paper_steps, seed=seed,
                                    gradient_penalty=None if discrete else "interpolates")  # fmt: skip
     else:
-        cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=estimator, seed=seed)
+        name, *opts = estimator.split("@")
+        kwargs = {k: _number(v) for k, _, v in (o.partition("=") for o in opts)}
+        cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=make_estimator(name, **kwargs), seed=seed)
     trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
     t0 = time.perf_counter()
@@ -95,6 +100,10 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
             "mean_w_corrupted": m.get("weights/mean_corrupted", float("nan")),
             "auc_clean_vs_corrupted": m.get("weights/auc_clean_vs_corrupted", float("nan")),
             "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
+
+
+def _number(text: str) -> int | float:
+    return int(text) if text.lstrip("-").isdigit() else float(text)
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -120,7 +129,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     a = p.parse_args(argv)
     estimators = a.estimators.split(",")
     for e in estimators:
-        if e not in ESTIMATORS:
+        if e.split("@")[0] not in ESTIMATORS:
             p.error(f"unknown estimator {e!r}; choose from {', '.join(ESTIMATORS)}")
     torch.set_num_threads(1)
     rows = []
@@ -128,7 +137,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         for seed in [int(s) for s in a.seeds.split(",")]:
             expert, supp, bad, discrete = load(spec, seed)
             for est in estimators:
-                if est == "factorised" and not discrete:
+                if est.startswith("factorised") and not discrete:
                     continue  # classifier heads need discrete targets
                 rows.append({"data": spec, "estimator": est, "seed": seed,
                              **measure(expert, supp, bad, discrete, est, seed, a.paper_steps)})  # fmt: skip
