@@ -238,7 +238,6 @@ class _FoldEnsemble:
             torch.manual_seed(ctx.seed + 104729 * tag)
             self.net = EnsembleMLP(groups * folds, in_dim, hidden, out_dim).to(ctx.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
-        self.member_fold = torch.arange(folds).repeat(groups)
         self.steps_done = 0
 
     def draw(self, weights: Sequence[Tensor], count: int, g: torch.Generator) -> Tensor:
