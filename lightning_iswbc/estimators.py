@@ -39,7 +39,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -107,6 +107,19 @@ class EnsembleMLP(nn.Module):
         return self.net(x)
 
 
+class _MarginalResidual(nn.Module):
+    """Per member a marginal discriminator ``m(x)`` and a residual ``c(z)``: ``(x, z) -> ([M, B], [M, B])``."""
+
+    def __init__(self, members: int, x_dim: int, z_dim: int, hidden_sizes: Sequence[int]) -> None:
+        super().__init__()
+        self.marginal = EnsembleMLP(members, x_dim, hidden_sizes, 1)
+        self.residual = EnsembleMLP(members, z_dim, hidden_sizes, 1)
+        self.members = 2 * members
+
+    def forward(self, x: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+        return self.marginal(x).squeeze(-1), self.residual(z).squeeze(-1)
+
+
 # ---------------------------------------------------------------------------- folds
 class FoldSplit:
     """A seeded, balanced assignment of ``n`` samples to ``folds`` parts, and draws outside a part.
@@ -134,11 +147,22 @@ class FoldSplit:
         self.order = torch.argsort(self.fold, stable=True)  # sample indices grouped by fold
         counts = torch.bincount(self.fold, minlength=folds)
         self.starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+        self._cache: list[tuple[Tensor, Tensor]] = []
+
+    def _cumsum(self, weights: Tensor) -> Tensor:
+        """``[0, cumsum(weights[order])]``, cached per weight tensor (a fit draws from the same few
+        tensors at every step; recomputing is O(n) per step)."""
+        for w, cum0 in self._cache:
+            if w is weights:
+                return cum0
+        cum0 = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(weights.double()[self.order], 0)])
+        self._cache = [(weights, cum0), *self._cache[:3]]
+        return cum0
 
     def draw_outside(self, members_fold: Tensor, count: int, weights: Tensor, g: torch.Generator) -> Tensor:
         """``[len(members_fold), count]`` sample indices, row ``m`` drawn ∝ ``weights`` outside fold ``members_fold[m]``."""
-        cum = torch.cumsum(weights.double()[self.order], 0)
-        cum0 = torch.cat([torch.zeros(1, dtype=cum.dtype), cum])
+        cum0 = self._cumsum(weights)
+        cum = cum0[1:]
         lo, hi = cum0[self.starts[members_fold]], cum0[self.starts[members_fold + 1]]
         allowed = cum0[-1] - (hi - lo)
         if bool((allowed <= 0).any()):
@@ -188,8 +212,9 @@ class RatioEstimator(ABC):
     """Base class: ``fit(ctx)`` returns ``log d_E/d_U`` for every union sample.
 
     Subclasses implement :meth:`fit`; they record what they learnt about themselves in
-    :attr:`diagnostics` (``disc/...`` metrics: held-out log-loss, the memorisation gauge) and
-    keep their networks in :meth:`state_dict`.
+    :attr:`diagnostics` (``disc/...`` metrics: held-out log-loss, the memorisation gauge).
+    :meth:`state_dict` holds the fit count and diagnostics, not the networks: the callback
+    checkpoints the weights themselves, which is all a resume needs.
     """
 
     name: str = "estimator"
@@ -231,12 +256,14 @@ class _FoldEnsemble:
     seeded draws, steps with DDP all-reduce, and the out-of-fold pass over the union."""
 
     def __init__(self, ctx: FitContext, folds: int, groups: int, in_dim: int, hidden: Sequence[int], out_dim: int,
-                 lr: float, weight_decay: float, tag: int) -> None:  # fmt: skip
+                 lr: float, weight_decay: float, tag: int, nets: Callable[[int], nn.Module] | None = None) -> None:  # fmt: skip
         self.ctx, self.folds, self.groups, self.tag = ctx, folds, groups, tag
         self.split = FoldSplit(len(ctx.union), folds, seed=ctx.seed + 7919 * tag)
         with torch.random.fork_rng(devices=[]):  # same network on every rank and every rerun
             torch.manual_seed(ctx.seed + 104729 * tag)
-            self.net = EnsembleMLP(groups * folds, in_dim, hidden, out_dim).to(ctx.device)
+            build = nets or (lambda m: EnsembleMLP(m, in_dim, hidden, out_dim))
+            # An EnsembleMLP unless `nets` builds another module with a `members` count.
+            self.net = cast(EnsembleMLP, build(groups * folds).to(ctx.device))
         self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
         self.steps_done = 0
 
@@ -316,7 +343,6 @@ class CrossFitDiscriminator(RatioEstimator):
         self.folds, self.steps, self.batch_size = folds, steps, batch_size
         self.hidden_sizes, self.lr, self.weight_decay = tuple(hidden_sizes), lr, weight_decay
         self.use_target = use_target
-        self._ens: _FoldEnsemble | None = None
 
     def _z(self, ctx: FitContext, x: Tensor, y: Tensor) -> Tensor:
         if not self.use_target:
@@ -380,7 +406,6 @@ class CrossFitDiscriminator(RatioEstimator):
             self.diagnostics[f"disc/{key}_heldout_auc"] = float(-best_loss.mean())
         if self.calibrate:
             self.diagnostics[f"disc/{key}_calibration_scale"] = scale
-        self._ens = ens
         self._fits += 1
         return oof
 
@@ -421,9 +446,6 @@ class CrossFitDiscriminator(RatioEstimator):
 
         return ctx.over_union(chunk, max(1, ctx.inference_batch_size // members), members).T
 
-    def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "net": None if self._ens is None else self._ens.net.state_dict()}
-
 
 class ConditionalRatio(RatioEstimator):
     """``log w = log[d_E(x,y)/d_U(x,y)] − (1 − α) · log[d_E(x)/d_U(x)]``, both cross-fitted.
@@ -446,17 +468,83 @@ class ConditionalRatio(RatioEstimator):
     name = "conditional"
 
     def __init__(self, marginal_power: float = 0.0, max_log_ratio: float = math.log(20.0), marginal_floor: float = 0.0,
-                 **kwargs: Any) -> None:  # fmt: skip
+                 residual: bool = False, stop_on_heldout: bool = False, **kwargs: Any) -> None:  # fmt: skip
         super().__init__()
         if not 0.0 <= marginal_power <= 1.0:
             raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
         if marginal_floor < 0:
             raise ValueError(f"`marginal_floor` should be >= 0, got {marginal_floor}")
         self.marginal_power, self.max_log_ratio, self.marginal_floor = marginal_power, max_log_ratio, marginal_floor
+        self.residual, self.stop_on_heldout = residual, stop_on_heldout
         self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
         self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
 
+    def _fit_residual(self, ctx: FitContext) -> Tensor:
+        """One fit of two nets per fold: ``m(x)`` trained as the marginal discriminator and ``c(x, y)``
+        trained so that ``stopgrad(m(x)) + c(x, y)`` is the joint one; ``c`` is the log-ratio."""
+        j, folds = self.joint, _trusted_count(ctx, self.joint.folds)
+        is_e = ctx.union.is_expert
+        x0, y0 = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
+        ens = _FoldEnsemble(ctx, folds, 2, 1, j.hidden_sizes, 1, j.lr, j.weight_decay, tag=self._fits * 4 + 3,
+                            nets=lambda m: _MarginalResidual(m // 2, x0.shape[-1], j._z(ctx, x0, y0).shape[-1],
+                                                             j.hidden_sizes))  # fmt: skip
+        trusted, ones = is_e.float(), torch.ones(len(is_e))
+        bce = nn.functional.binary_cross_entropy_with_logits
+        net = cast(_MarginalResidual, ens.net)
+        held = [_batch(ctx, h) for h in j._holdout(ens, is_e)]
+        best_loss, best_step = float("inf"), 0
+        best = [p.detach().clone() for p in ens.net.parameters()]
+        for s in range(j.steps + 1):
+            if self.stop_on_heldout and (s % j.check_every == 0 or s == j.steps):
+                with torch.no_grad():  # the joint m + c on each member's own held-out fold
+                    (me, ce), (mu, cu) = (net(x, j._z(ctx, x, y)) for x, y in held)
+                    loss_h = float(bce(me + ce, torch.ones_like(me)) + bce(mu + cu, torch.zeros_like(mu)))
+                if loss_h < best_loss:
+                    best_loss, best_step = loss_h, s
+                    for b, p in zip(best, ens.net.parameters()):
+                        b.copy_(p.detach())
+            if s == j.steps:
+                break
+            g = ens.generator(s)
+            ie, iu = ens.draw([trusted], j.batch_size, g), ens.draw([ones], j.batch_size, g)
+            (xe, ye), (xu, yu) = _batch(ctx, ie), _batch(ctx, iu)
+            me, ce = net(xe, j._z(ctx, xe, ye))
+            mu, cu = net(xu, j._z(ctx, xu, yu))
+            loss = bce(me, torch.ones_like(me)) + bce(mu, torch.zeros_like(mu))
+            loss = loss + bce(me.detach() + ce, torch.ones_like(ce)) + bce(mu.detach() + cu, torch.zeros_like(cu))
+            ens.step(loss / 2)
+        if self.stop_on_heldout:
+            with torch.no_grad():
+                for b, p in zip(best, ens.net.parameters()):
+                    p.copy_(b)
+        members = folds
+
+        def chunk(b: dict[str, Any]) -> Tensor:
+            x = ctx.encode(b[ctx.input_key].to(ctx.device)).float().reshape(len(b[ctx.input_key]), -1)
+            y = torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+            x = x.unsqueeze(0).expand(members, -1, -1)
+            m, c = net(x, j._z(ctx, x, y.unsqueeze(0).expand(members, *y.shape)))
+            return torch.cat([m, c]).T
+
+        per = ctx.over_union(chunk, max(1, ctx.inference_batch_size // members), 2 * members).T  # [2K, n]
+        lm, lc = ens.out_of_fold(per, 0), ens.out_of_fold(per, 1)
+        is_e_d = is_e.to(lc.device)
+        joint = lm + lc
+        self.diagnostics = {
+            "disc/joint_heldout_logloss": float(bce(joint[is_e_d], torch.ones_like(joint[is_e_d]))
+                                                 + bce(joint, torch.zeros_like(joint))),  # fmt: skip
+            "disc/marginal_heldout_logloss": float(bce(lm[is_e_d], torch.ones_like(lm[is_e_d]))
+                                                    + bce(lm, torch.zeros_like(lm))),  # fmt: skip
+            "disc/memorisation": _gauge(ens.in_fold(per, 1), lc, is_e_d),
+        }
+        if self.stop_on_heldout:
+            self.diagnostics["disc/steps_kept"] = float(best_step)
+        self._fits += 1
+        return (lc + self.marginal_power * lm).clamp(max=self.max_log_ratio)
+
     def fit(self, ctx: FitContext) -> Tensor:
+        if self.residual:
+            return self._fit_residual(ctx)
         lj = self.joint.fit(ctx)
         lm = self.marginal.fit(ctx) if self.marginal_power < 1 else torch.zeros_like(lj)
         if self.marginal_floor > 0:

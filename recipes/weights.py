@@ -12,7 +12,7 @@ Run::
     python -m recipes.weights --data digits:symmetric:0.4,digits:pairflip:0.6 --seeds 0,1,2
     python -m recipes.weights --data mujoco:Hopper-v5:noisy_expert --estimators paper,crossfit,conditional
 
-An estimator may carry keyword arguments: ``conditional@marginal_floor=0.1@folds=3``.
+An estimator may carry keyword arguments: ``conditional@marginal_floor=0.1@folds=3@hidden_sizes=64x64@residual=true``.
 
 Data: ``digits:KIND:RATE`` (the main job's data) or ``mujoco:ENV:SETTING`` (the MuJoCo recipe's,
 built from the committed experts; needs the ``mujoco`` extra). ``paper`` is the in-sample
@@ -102,7 +102,12 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
             "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
 
 
-def _number(text: str) -> int | float:
+def _number(text: str) -> int | float | bool | tuple[int, ...]:
+    """An option's value: ``true``/``false``, ``64x64`` (hidden sizes), an int or a float."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    if "x" in text:
+        return tuple(int(t) for t in text.split("x"))
     return int(text) if text.lstrip("-").isdigit() else float(text)
 
 

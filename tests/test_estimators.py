@@ -81,13 +81,15 @@ def test_ensemble_members_are_independent() -> None:
     assert torch.equal(y[0], y2[0]) and torch.equal(y[2], y2[2]) and not torch.equal(y[1], y2[1])
 
 
-@pytest.mark.parametrize("name", ["crossfit", "factorised"])
+@pytest.mark.parametrize("name", ["crossfit", "factorised", "conditional"])
 def test_out_of_fold_weights_do_not_depend_on_their_own_fold(name: str) -> None:
     expert, supp, bad = label_noise_problem(n_e=40, n_s=200)
 
     def estimator():  # type: ignore[no-untyped-def]
         if name == "crossfit":
             return CrossFitDiscriminator(folds=4, steps=60, batch_size=32, hidden_sizes=(16,))
+        if name == "conditional":  # the residual form: marginal and residual nets per fold
+            return ConditionalRatio(folds=4, steps=60, batch_size=32, hidden_sizes=(16,), residual=True)
         # Calibration fits one temperature per head group on every fold's held-out predictions:
         # the only quantity shared across folds, switched off here.
         return FactorisedClassifierRatio(folds=4, steps=60, rounds=0, batch_size=32, hidden_sizes=(16,), calibrate=False)
@@ -153,17 +155,38 @@ def test_factorised_finds_label_noise_and_reports_honest_diagnostics() -> None:
     assert len(est.round_logloss) == 2
 
 
-def test_conditional_ratio_divides_out_the_state_ratio() -> None:
+@pytest.mark.parametrize("residual", [False, True])
+def test_conditional_ratio_divides_out_the_state_ratio(residual: bool) -> None:
     # Actions are the same function of the state in both sets; only the states differ.
     g = torch.Generator().manual_seed(1)
     se, ss = torch.randn(60, 2, generator=g), torch.randn(600, 2, generator=g) + 1.0
     expert, supp = {"obs": se, "action": se.sum(1, keepdim=True)}, {"obs": ss, "action": ss.sum(1, keepdim=True)}
     kw = dict(folds=4, steps=300, batch_size=64, hidden_sizes=(32,))
     joint = fit_weights(expert, supp, CrossFitDiscriminator(**kw), target_embedding="identity").weights
-    cond = fit_weights(expert, supp, ConditionalRatio(**kw), target_embedding="identity").weights
+    cond = fit_weights(expert, supp, ConditionalRatio(residual=residual, **kw), target_embedding="identity").weights
     assert joint is not None and cond is not None
     # The joint ratio follows the states; the conditional one is flat (up to estimation noise).
     assert float(joint.log().std()) > 2 * float(cond.log().std())
+
+
+def test_residual_conditional_ratio_finds_wrong_actions_away_from_the_trusted_states() -> None:
+    # Trusted states are a narrow slice of the union's; a quarter of the union's actions are
+    # random. Dividing two ratio estimates that both vanish away from the trusted states gives
+    # noise there; the residual form learns the action's log-ratio on top of the state's.
+    g = torch.Generator().manual_seed(0)
+    se, ss = torch.randn(40, 3, generator=g), torch.randn(800, 3, generator=g) * 2.0
+    actions = ss.sum(1, keepdim=True).clone()
+    bad = torch.zeros(800, dtype=torch.bool)
+    bad[::4] = True
+    actions[bad] = torch.rand(int(bad.sum()), 1, generator=g) * 12 - 6
+    expert, supp = {"obs": se, "action": se.sum(1, keepdim=True)}, {"obs": ss, "action": actions}
+    kw = dict(folds=4, steps=300, batch_size=64, hidden_sizes=(32, 32))
+    ratio = {}
+    for residual in (False, True):
+        m = fit_weights(expert, supp, ConditionalRatio(residual=residual, **kw), bad=bad,
+                        target_embedding="identity").weight_metrics()  # fmt: skip
+        ratio[residual] = m["weights/mean_corrupted"] / m["weights/mean_clean"]
+    assert ratio[True] < 0.6 and ratio[True] < ratio[False] - 0.1
 
 
 def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None):  # type: ignore[no-untyped-def]
