@@ -24,8 +24,9 @@ Estimators, by name (:func:`make_estimator`):
 
 - ``"crossfit"``: :class:`CrossFitDiscriminator`, the paper's discriminator on ``(x, y)``,
   cross-fitted;
-- ``"conditional"``: :class:`ConditionalRatio`, the cross-fitted joint ratio divided by a
-  cross-fitted ``x``-only ratio (tempered): what imitation from one trajectory needs;
+- ``"conditional"``: :class:`ConditionalRatio`, the joint ratio with the ``x``-only ratio
+  divided out (a cross-fitted marginal discriminator and a residual on top of it): what
+  imitation from one trajectory needs;
 - ``"factorised"``: :class:`FactorisedClassifierRatio`, ``p_E(y|x) / p_U(y|x)`` from cross-fitted
   classifier heads, refined in rounds, for discrete targets (labels, discrete actions).
 
@@ -448,27 +449,44 @@ class CrossFitDiscriminator(RatioEstimator):
 
 
 class ConditionalRatio(RatioEstimator):
-    """``log w = log[d_E(x,y)/d_U(x,y)] − (1 − α) · log[d_E(x)/d_U(x)]``, both cross-fitted.
+    """``log w = log[d_E(x,y)/d_U(x,y)] − (1 − α) · log[d_E(x)/d_U(x)]``, cross-fitted.
 
     With ``marginal_power`` α = 0 this is the conditional ratio ``π_E(y|x) / π_U(y|x)``: *is this
     the expert's action, here?* With α = 1 it is the joint ratio. A trusted set of one trajectory
     covers a narrow slice of the expert's states, so the joint ratio reweights *states* towards
     that slice and drops clean data; dividing out the state ratio keeps them.
 
+    Two ways to estimate it:
+
+    - ``residual=True`` (default): per fold one marginal discriminator ``m(x)`` and one residual
+      ``c(x, y)``, fitted together so that ``stopgrad(m(x)) + c(x, y)`` is the joint
+      discriminator; ``c`` is the conditional log-ratio. Where ``m`` already tells the states
+      apart, ``c`` only has to say whether the action is the expert's.
+    - ``residual=False``: two separate cross-fitted discriminators, joint and marginal, and their
+      difference. Far from the trusted states both logits are very negative and their
+      difference is noise (measured on Hopper expert & random: random transitions got the
+      weight of clean ones, AUC 0.62 against the residual form's 0.94).
+
     Args:
         marginal_power: α in ``[0, 1]``.
-        max_log_ratio: the joint/marginal quotient of two noisy estimates is capped at this
-            log value before it is returned (``log 20`` by default).
-        marginal_floor: divide by the state ratio only down to this value (0: everywhere). Far
-            from the trusted states both ratios vanish and their quotient is noise: a random
-            policy's states then get the weights of expert ones.
-        **kwargs: passed to both :class:`CrossFitDiscriminator` s (folds, steps, ...).
+        max_log_ratio: the log-ratio is capped at this value (``log 20`` by default).
+        marginal_floor: ``residual=False`` only: divide by the state ratio only down to this value
+            (0: everywhere).
+        residual: see above.
+        stop_on_heldout: ``residual=True`` only: keep the step (checked every ``check_every``)
+            with the lowest held-out joint log-loss. Measured on Hopper it stops at the start
+            (held-out log-loss never falls below chance with 40 trusted samples) and loses the
+            ranking (AUC 0.53), so it is off.
+        **kwargs: passed to the :class:`CrossFitDiscriminator` s (folds, steps, batch_size, ...),
+            with these defaults: ``steps=300``, ``hidden_sizes=(64, 64)``, ``weight_decay=1e-2``
+            (chosen on the MuJoCo recipe's data by AUC and ESS; bigger or longer-trained nets
+            memorise the trusted set and concentrate the weights).
     """
 
     name = "conditional"
 
     def __init__(self, marginal_power: float = 0.0, max_log_ratio: float = math.log(20.0), marginal_floor: float = 0.0,
-                 residual: bool = False, stop_on_heldout: bool = False, **kwargs: Any) -> None:  # fmt: skip
+                 residual: bool = True, stop_on_heldout: bool = False, **kwargs: Any) -> None:  # fmt: skip
         super().__init__()
         if not 0.0 <= marginal_power <= 1.0:
             raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
@@ -476,6 +494,7 @@ class ConditionalRatio(RatioEstimator):
             raise ValueError(f"`marginal_floor` should be >= 0, got {marginal_floor}")
         self.marginal_power, self.max_log_ratio, self.marginal_floor = marginal_power, max_log_ratio, marginal_floor
         self.residual, self.stop_on_heldout = residual, stop_on_heldout
+        kwargs = {"steps": 300, "hidden_sizes": (64, 64), "weight_decay": 1e-2, **kwargs}
         self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
         self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
 

@@ -18,7 +18,11 @@ not counted, it happens before the timed steps), and what the joint step is made
 ``_every4`` (one discriminator step every 2 / 4 batches, ``disc_update_every``),
 ``lightning_iswbc_joint_lazygp4`` (the penalty on every 4th discriminator step, ``gp_every``),
 their combination, and ``lightning_demodice`` (``DemoDICECallback``; needs ``--synthetic``
-or data with next states).
+or data with next states). ``total_nbcu`` and ``total_iswbc_default`` time whole runs of
+``--total-steps`` steps from the start of training, so the default estimator's fit before the
+first step is counted: the ratio of the two is the default ISW-BC's cost per step::
+
+    python -m recipes.mujoco.speed --variants total_nbcu,total_iswbc_default --rounds 3
 """
 
 from __future__ import annotations
@@ -54,6 +58,10 @@ class _Clock(L.Callback):
 
     def __init__(self, warmup: int) -> None:
         self.warmup, self.t0, self.t1 = warmup, 0.0, 0.0
+
+    def on_train_start(self, trainer, *args) -> None:
+        if self.warmup < 0:  # a "total" variant: from before the weights are fitted
+            self.t0 = time.perf_counter()
 
     def on_train_batch_end(self, trainer, *args) -> None:
         if trainer.global_step == self.warmup:
@@ -100,6 +108,8 @@ def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str |
     callbacks: list[L.Callback] = [_Clock(warmup)]
     if schedule == "demodice":
         callbacks.append(DemoDICECallback(expert, union, **cb_kwargs))
+    elif schedule == "default":  # the callback's default estimator, fitted before training
+        callbacks.append(DiscriminatorCallback(expert, union, **cb_kwargs))
     elif schedule is not None:
         callbacks.append(
             DiscriminatorCallback(
@@ -111,10 +121,11 @@ def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str |
                 **{"gradient_penalty": "interpolates", **cb_kwargs},
             )
         )
-    sampler = RandomSampler(union, replacement=True, num_samples=(steps + warmup) * BATCH)
+    total = steps + max(warmup, 0)
+    sampler = RandomSampler(union, replacement=True, num_samples=total * BATCH)
     loader = DataLoader(union, batch_size=BATCH, sampler=sampler, collate_fn=batch_collate)
     trainer = L.Trainer(
-        max_steps=steps + warmup,
+        max_steps=total,
         callbacks=callbacks,
         logger=False,
         enable_checkpointing=False,
@@ -125,7 +136,7 @@ def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str |
     )
     trainer.fit(module, loader)
     clock = callbacks[0]
-    return (steps - 1) / (clock.t1 - clock.t0)
+    return (steps if warmup < 0 else steps - 1) / (clock.t1 - clock.t0)
 
 
 def load(synthetic: bool, env: str) -> tuple[dict, dict]:
@@ -150,6 +161,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1000, help="timed steps per measurement")
     p.add_argument("--warmup", type=int, default=50)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--total-steps", type=int, default=6000,
+                   help="steps of the total_* variants (the recipe's budget), timed with the weights' fit")
     p.add_argument("--env", default="Hopper-v5")
     p.add_argument("--variants", default="", help="comma-separated subset of the variants (default: all)")
     p.add_argument("--synthetic", action="store_true", help="random tensors of Hopper's shapes instead of data")
@@ -174,6 +187,9 @@ def main() -> None:
         "lightning_iswbc_joint_every2_lazygp4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
                                                                   disc_update_every=2, gp_every=4),
         "lightning_demodice": lambda: lightning(expert, supp, args.steps, args.warmup, "demodice"),
+        # Whole runs, timed from the start of training: the default estimator's fit is included.
+        "total_nbcu": lambda: lightning(expert, supp, args.total_steps, -1, None),
+        "total_iswbc_default": lambda: lightning(expert, supp, args.total_steps, -1, "default"),
     }
     if args.variants:
         variants = {k: variants[k] for k in args.variants.split(",")}
@@ -182,11 +198,15 @@ def main() -> None:
         for name, fn in variants.items():
             rates[name].append(fn())
             print(f"round {r} {name}: {rates[name][-1]:.0f} steps/s", flush=True)
-    base = statistics.median(rates["plain_nbcu"])
-    print(f"\n| variant | steps/s (median of {args.rounds}) | × plain NBCU |\n|---|---|---|")
+    base_name = "plain_nbcu" if "plain_nbcu" in rates else next(iter(rates))
+    base = statistics.median(rates[base_name])
+    print(f"\n| variant | steps/s (median of {args.rounds}) | × {base_name} |\n|---|---|---|")
     for name, rs in rates.items():
         m = statistics.median(rs)
         print(f"| {name} | {m:.0f} | {m / base:.2f} |")
+    if "total_nbcu" in rates and "total_iswbc_default" in rates:
+        cost = statistics.median(a / b for a, b in zip(rates["total_nbcu"], rates["total_iswbc_default"]))
+        print(f"\nthe default ISW-BC's wall time per step, fit included: {cost:.2f}× NBCU's (target ≤ 1.25)")
 
 
 if __name__ == "__main__":
