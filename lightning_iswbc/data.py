@@ -17,6 +17,7 @@ Two kinds of dataset:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -184,6 +185,15 @@ def make_union(
     """
     e = TensorDictDataset(expert) if isinstance(expert, Mapping) else expert
     s = TensorDictDataset(supplementary) if isinstance(supplementary, Mapping) else supplementary
+    n_e, n_s = _length(e, "expert"), _length(s, "supplementary")
+    if n_e > n_s:
+        warnings.warn(
+            f"make_union(expert, supplementary): the trusted set ({n_e} samples) is larger than the supplementary "
+            f"one ({n_s}); ISW-BC expects a little trusted data and a lot of imperfect data. If the arguments "
+            "are swapped, the weights come out upside down: call make_union(trusted, imperfect)",
+            UserWarning,
+            stacklevel=2,
+        )
     flags = None if is_corrupted is None else torch.as_tensor(is_corrupted, dtype=torch.bool)
     if isinstance(e, TensorDictDataset) and isinstance(s, TensorDictDataset):
         return _TensorUnion(e, s, flags)

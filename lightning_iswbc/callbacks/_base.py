@@ -8,6 +8,7 @@ everything that must be the same for all of them: expert batches, DDP, metrics, 
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
@@ -16,7 +17,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 from torch import Tensor
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset
 from torchmetrics.functional.classification import binary_auroc
 from typing_extensions import override
 
@@ -26,6 +27,57 @@ from lightning_iswbc.functional.weights import effective_sample_size
 from lightning_iswbc.sampler import ImportanceWeightedSampler
 
 __all__ = ["WeightingCallback"]
+
+
+class _ReadMarker(Tensor):
+    """A weight tensor that records whether any torch operation read it (results are plain tensors)."""
+
+    was_read: bool
+
+    @staticmethod
+    def wrap(t: Tensor) -> _ReadMarker:
+        m = t.as_subclass(_ReadMarker)
+        m.was_read = False
+        return m
+
+    @classmethod
+    def __torch_function__(cls, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        for a in (*args, *(kwargs or {}).values()):
+            if isinstance(a, _ReadMarker):
+                a.was_read = True
+        with torch._C.DisableTorchFunctionSubclass():
+            return func(*args, **(kwargs or {}))
+
+
+def fingerprint(dataset: Dataset[Any], probes: int = 256) -> dict[str, Any]:
+    """``{"n": len, "hash": sha1}`` of a dataset: its length and the bytes of every sample of a
+    tensor dataset up to 256 MB, else of ``probes`` evenly spaced samples, key by key."""
+    n = len(dataset)  # type: ignore[arg-type]
+    h = hashlib.sha1(str(n).encode())
+    tensors = getattr(dataset, "tensors", None)
+    if isinstance(tensors, Mapping) and sum(t.numel() * t.element_size() for t in tensors.values()) <= 2**28:
+        items = sorted(tensors.items())
+    else:
+        idx = torch.linspace(0, max(n - 1, 0), steps=min(n, probes)).round().long().unique()
+        items = sorted(fetch_batch(dataset, idx).items()) if n else []
+    for k, v in items:
+        h.update(str(k).encode())
+        if isinstance(v, Tensor):
+            h.update(str(v.dtype).encode() + str(tuple(v.shape)).encode())
+            h.update(v.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy())
+        else:
+            h.update(repr(v).encode())
+    return {"n": n, "hash": h.hexdigest()}
+
+
+def _flatten(obj: Any) -> list[Any]:
+    """The leaves of a train_dataloader (a loader, or lists/dicts of loaders, or a CombinedLoader)."""
+    obj = getattr(obj, "iterables", obj)
+    if isinstance(obj, Mapping):
+        return [x for v in obj.values() for x in _flatten(v)]
+    if isinstance(obj, (list, tuple)):
+        return [x for v in obj for x in _flatten(v)]
+    return [obj]
 
 ApplyMode = Literal["loss", "sampler"]
 
@@ -91,6 +143,11 @@ class WeightingCallback(Callback):
         # restored before then waits in _pending_state.
         self._optimizer: torch.optim.Optimizer | None = None
         self._pending_state: dict[str, Any] | None = None
+        # Checked once per fit: the loader draws from `sampler`; training_step reads the weight.
+        self._sampler_checked = False
+        self._weight_read_checked = False
+        self._attached = False
+        self._fingerprint: dict[str, Any] | None = None
 
     @property
     def state_key(self) -> str:
@@ -125,9 +182,17 @@ class WeightingCallback(Callback):
     # ----------------------------------------------------------------- Lightning hooks
     @override
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self._attached = True
+        self._sampler_checked = self._weight_read_checked = False
         self._device = trainer.strategy.root_device
         self._world_size = trainer.world_size
         self._rank = trainer.global_rank
+
+    @override
+    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.sampler is not None and not self._sampler_checked:
+            self._check_loader_uses_sampler(trainer)
+            self._sampler_checked = True
 
     @override
     def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
@@ -136,7 +201,53 @@ class WeightingCallback(Callback):
         if self.apply == "sampler":
             # Resampling already applied the weights; a loss weight too would square them.
             w = torch.ones_like(w)
-        batch["weight"] = w.detach()
+        self._put_weight(batch, w)
+
+    @override
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:  # fmt: skip
+        marker = batch.get("weight") if isinstance(batch, dict) else None
+        if isinstance(marker, _ReadMarker):
+            self._weight_read_checked = True
+            if not marker.was_read:
+                raise RuntimeError(
+                    f"{type(pl_module).__name__}.training_step never read batch['weight'], so "
+                    f"{type(self).__name__}'s weights are not applied and the run trains unweighted (NBCU). "
+                    "Reduce the per-sample loss with lightning_iswbc.weighted_mean(loss, batch), or pass "
+                    "`sampler=ImportanceWeightedSampler(...)` to the callback and the DataLoader to apply them by resampling"
+                )
+
+    def _put_weight(self, batch: dict[str, Any], w: Tensor) -> None:
+        """``batch["weight"] = w``; on the first loss-weighted batch of a fit, wrapped so that
+        :meth:`on_train_batch_end` can tell whether ``training_step`` read it."""
+        w = w.detach()
+        if self.apply == "loss" and not self._weight_read_checked:
+            w = _ReadMarker.wrap(w)
+        batch["weight"] = w
+
+    def _check_loader_uses_sampler(self, trainer: pl.Trainer) -> None:
+        loaders = [dl for dl in _flatten(trainer.train_dataloader) if isinstance(dl, DataLoader)]
+        if not loaders:
+            return  # not a DataLoader (a custom iterable): nothing to inspect
+        found = []
+        for dl in loaders:
+            chain = [dl.sampler, getattr(dl.batch_sampler, "sampler", None)]
+            seen: list[Any] = []
+            while chain:  # unwrap Lightning's DistributedSamplerWrapper and similar wrappers
+                s = chain.pop()
+                if s is None or any(s is t for t in seen) or len(seen) > 16:
+                    continue
+                seen.append(s)
+                chain += [getattr(s, "sampler", None), getattr(s, "_sampler", None), getattr(s, "dataset", None)]
+            found.append(any(s is self.sampler for s in seen))
+        if not any(found):
+            kind = type(loaders[0].sampler).__name__
+            raise ValueError(
+                f"{type(self).__name__} was given `sampler=` but the training DataLoader draws with {kind}, not with "
+                "that ImportanceWeightedSampler: every batch would get weight 1 and uniform draws (NBCU). Build the "
+                "loader as DataLoader(union, sampler=the_same_sampler, batch_size=..., collate_fn=batch_collate), "
+                "without shuffle=True"
+            )
 
     @override
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -190,6 +301,14 @@ class WeightingCallback(Callback):
         """The target embedding named by ``spec`` (a module is returned as is)."""
         if not isinstance(spec, str):
             return spec
+        y0 = torch.as_tensor(self.expert[0][self.target_key])
+        if spec == "identity" and not (y0.is_floating_point() or y0.is_complex()):
+            raise ValueError(
+                f"the targets `{self.target_key}` are integers ({y0.dtype}), class labels or discrete actions, but "
+                "target_embedding='identity' (the default) would feed them to the discriminator as one continuous "
+                "number; pass target_embedding='onehot' (or 'random_projection' for many classes). If they are "
+                "continuous values, store them as floats"
+            )
         if spec != "identity" and num_classes is None:
             num_classes = self._infer_num_classes()
         y = torch.as_tensor(self.expert[0][self.target_key])
@@ -255,7 +374,8 @@ class WeightingCallback(Callback):
             self.sampler.set_weights(self._weights.cpu())
 
     def weight_metrics(self) -> dict[str, float]:
-        """Metrics of the current union weights (``weights/...``); empty before any weights.
+        """Metrics of the current union weights (``weights/...``); empty before the first fit
+        has any (raises on a callback never attached to a Trainer).
 
         ``weights/ess`` is Kish's effective sample size as a fraction of the union size;
         ``weights/auc_expert_vs_supplementary`` is how well the weights rank expert above
@@ -263,6 +383,11 @@ class WeightingCallback(Callback):
         how well they rank clean supplementary samples above corrupted ones.
         """
         if self._weights is None:
+            if not self._attached:
+                raise RuntimeError(
+                    f"{type(self).__name__}.weight_metrics(): this callback has not been attached to a fit yet, "
+                    "so it has no weights; pass it to Trainer(callbacks=[...]) and call trainer.fit first"
+                )
             return {}
         w = self._weights.detach().float().cpu()
         is_e = self.union.is_expert
@@ -285,8 +410,30 @@ class WeightingCallback(Callback):
         return out
 
     def _base_state(self) -> dict[str, Any]:
-        return {"weights": self.weights}
+        return {"weights": self.weights, "data": self._data_fingerprint()}
 
     def _load_base_state(self, state: dict[str, Any]) -> None:
+        self._check_data(state)
         if state.get("weights") is not None:
             self._set_union_weights(state["weights"])
+
+    def _data_fingerprint(self) -> dict[str, Any]:
+        """Sizes and content hashes of the union and the trusted set (computed once)."""
+        if self._fingerprint is None:
+            self._fingerprint = {"union": fingerprint(self.union), "expert": fingerprint(self.expert)}
+        return self._fingerprint
+
+    def _check_data(self, state: dict[str, Any]) -> None:
+        """Refuse a checkpoint whose weights belong to other data (older checkpoints carry no fingerprint)."""
+        saved = state.get("data")
+        if not saved:
+            return
+        mine = self._data_fingerprint()
+        for part in ("expert", "union"):
+            if saved.get(part) != mine[part]:
+                raise ValueError(
+                    f"this checkpoint of {type(self).__name__} was written for another {part} "
+                    f"({saved[part]['n']} samples, content hash {saved[part]['hash'][:12]}) than the one given now "
+                    f"({mine[part]['n']} samples, hash {mine[part]['hash'][:12]}): its weights would index the wrong "
+                    "samples. Resume with the same data, or start a new run (no ckpt_path)"
+                )

@@ -198,7 +198,7 @@ class DiscriminatorCallback(WeightingCallback):
         self.disc_update_every = disc_update_every
         self._num_disc_steps = 0
         self._num_batches = 0  # union batches seen by the joint schedule
-        self._zero_count = self._seen_count = 0
+        self._zero_count = self._seen_count = self._zero_batches = 0
         self._pretrained = False
         self._num_fits = 0
         self._last_metrics: dict[str, Tensor] = {}
@@ -271,6 +271,12 @@ class DiscriminatorCallback(WeightingCallback):
         w = self._postprocess(logits, require_nonzero=False)
         self._zero_count += int((w == 0).sum())
         self._seen_count += len(w)
+        # An all-zero batch can happen by chance; an all-zero union cannot train. Look at the whole
+        # union (one inference pass) on the first all-zero batch and every 100th in a row after it,
+        # rather than finding out at the end of the epoch.
+        self._zero_batches = self._zero_batches + 1 if not bool((w > 0).any()) else 0
+        if self._zero_batches % 100 == 1:
+            self._postprocess(self._over_union(lambda b: self._logits(pl_module, b), self.inference_batch_size))
         return w
 
     def _joint_logits(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:

@@ -151,7 +151,7 @@ class DWBCCallback(WeightingCallback):
                 batch[key] = torch.cat([batch[key], expert[key].to(batch[key].dtype)])
         batch["index"] = torch.cat([batch["index"], torch.full((n_u,), -1, device=batch["index"].device)])
         batch["is_expert"] = torch.cat([batch["is_expert"], torch.ones(n_u, dtype=torch.bool, device=batch["index"].device)])
-        batch["weight"] = torch.cat([w_u, w_e * (total / n_u)]).detach()
+        self._put_weight(batch, torch.cat([w_u, w_e * (total / n_u)]))
         self._num_steps += 1
 
     def _update(self, d_e: Tensor, d_o: Tensor) -> None:
@@ -177,9 +177,10 @@ class DWBCCallback(WeightingCallback):
     def state_dict(self) -> dict[str, Any]:
         assert self.discriminator is not None and self._optimizer is not None
         return {"discriminator": self.discriminator.state_dict(), "optimizer": self._optimizer.state_dict(),
-                "num_steps": self._num_steps}
+                "num_steps": self._num_steps, "data": self._data_fingerprint()}
 
     def _load(self, state: dict[str, Any]) -> None:
+        self._check_data(state)
         assert self.discriminator is not None and self._optimizer is not None
         self.discriminator.load_state_dict(state["discriminator"])
         self._optimizer.load_state_dict(state["optimizer"])

@@ -184,6 +184,16 @@ def test_all_zero_weights_after_clipping_stop_training_with_a_reason() -> None:
         quiet_trainer(max_epochs=1, callbacks=[cb]).fit(TinyClassifier(), loader(union))
 
 
+def test_all_zero_weights_in_the_joint_schedule_stop_at_the_first_batch() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", clip_max=1e6, clip_min=1e5)
+    trainer = quiet_trainer(max_epochs=1, callbacks=[cb])
+    with pytest.raises(ValueError, match="every importance weight is zero after clipping"):
+        trainer.fit(TinyClassifier(), loader(union))
+    assert trainer.global_step == 0  # not after an epoch of all-zero batches
+
+
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [

@@ -43,3 +43,30 @@ def test_resume_is_exact(tmp_path: Path, schedule: str, resampling: bool) -> Non
         assert list(s_full) == list(s_res)  # type: ignore[arg-type]
     # The resumed run trained only the last two epochs: the model saw half the batches.
     assert len(model_res.seen_weights) * 2 == len(model_full.seen_weights)
+
+
+@pytest.mark.parametrize("change", ["same_size_other_content", "bigger", "smaller", "other_trusted"])
+def test_resume_with_other_data_is_refused_by_name(tmp_path: Path, change: str) -> None:
+    expert, supp, _ = label_noise_problem()
+
+    def fit(e: dict, s: dict, out: Path, ckpt: Path | None = None) -> None:
+        union = make_union(e, s)
+        cb = DiscriminatorCallback(e, union, target_embedding="onehot", num_classes=2, schedule="joint",
+                                   hidden_sizes=(8,), batch_size=16)  # fmt: skip
+        trainer = quiet_trainer(max_epochs=1, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
+                                enable_checkpointing=True)  # fmt: skip
+        trainer.fit(TinyClassifier(), DataLoader(union, batch_size=32, collate_fn=batch_collate), ckpt_path=ckpt)
+
+    fit(expert, supp, tmp_path / "a")
+    e2, s2 = dict(expert), dict(supp)
+    if change == "same_size_other_content":
+        s2["action"] = 1 - supp["action"]
+    elif change == "bigger":
+        s2 = {k: torch.cat([v, v[:10]]) for k, v in supp.items()}
+    elif change == "smaller":
+        s2 = {k: v[:-10] for k, v in supp.items()}
+    else:
+        e2 = {k: v.flip(0) for k, v in expert.items()}
+    part = "expert" if change == "other_trusted" else "union"
+    with pytest.raises(ValueError, match=f"written for another {part}.*Resume with the same data"):
+        fit(e2, s2, tmp_path / "b", ckpt=tmp_path / "a" / "last.ckpt")

@@ -1,0 +1,88 @@
+"""Misuses that would silently train the wrong thing stop with a message that names the fix."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import TinyClassifier, label_noise_problem, quiet_trainer
+from torch import nn
+from torch.utils.data import DataLoader
+
+from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union
+
+
+def callback(union, expert, **kw):  # type: ignore[no-untyped-def]
+    return DiscriminatorCallback(expert, union, target_embedding="onehot", estimator="paper", schedule="joint",
+                                 hidden_sizes=(8,), batch_size=16, **kw)  # fmt: skip
+
+
+class IgnoresWeight(TinyClassifier):
+    """Averages its loss itself: the callback's weights never reach the gradient."""
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        return nn.functional.cross_entropy(self.out(self.features(batch["obs"])), batch["action"])
+
+
+class ReadsWeightByHand(TinyClassifier):
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        loss = nn.functional.cross_entropy(self.out(self.features(batch["obs"])), batch["action"], reduction="none")
+        return (loss * batch["weight"]).mean()
+
+
+def test_sampler_given_but_the_loader_shuffles() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=64)
+    cb = callback(union, expert, sampler=sampler)
+    loader = DataLoader(union, batch_size=16, shuffle=True, collate_fn=batch_collate)
+    with pytest.raises(ValueError, match="draws with RandomSampler, not with that ImportanceWeightedSampler"):
+        quiet_trainer(max_steps=2, callbacks=[cb]).fit(TinyClassifier(), loader)
+
+
+def test_sampler_given_and_used_trains() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=64)
+    cb = callback(union, expert, sampler=sampler)
+    loader = DataLoader(union, batch_size=16, sampler=sampler, collate_fn=batch_collate)
+    quiet_trainer(max_steps=3, callbacks=[cb]).fit(TinyClassifier(), loader)
+    assert cb.weights is not None
+
+
+def test_a_module_that_never_reads_the_weight_is_stopped_at_the_first_step() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    trainer = quiet_trainer(max_steps=5, callbacks=[callback(union, expert)])
+    with pytest.raises(RuntimeError, match=r"never read batch\['weight'\].*weighted_mean"):
+        trainer.fit(IgnoresWeight(), DataLoader(union, batch_size=16, collate_fn=batch_collate))
+    assert trainer.global_step == 1  # stopped after the first step, not after an epoch
+
+
+def test_reading_the_weight_by_hand_counts() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    trainer = quiet_trainer(max_steps=3, callbacks=[callback(union, expert)])
+    trainer.fit(ReadsWeightByHand(), DataLoader(union, batch_size=16, collate_fn=batch_collate))
+    assert trainer.global_step == 3
+
+
+def test_weight_metrics_of_a_callback_never_attached() -> None:
+    expert, supp, _ = label_noise_problem()
+    cb = callback(make_union(expert, supp), expert)
+    with pytest.raises(RuntimeError, match="not been attached to a fit"):
+        cb.weight_metrics()
+
+
+def test_integer_labels_with_the_identity_embedding_point_to_onehot() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    cb = DiscriminatorCallback(expert, union, estimator="paper", schedule="joint", hidden_sizes=(8,))
+    with pytest.raises(ValueError, match="integers.*target_embedding='onehot'"):
+        quiet_trainer(max_steps=1, callbacks=[cb]).fit(TinyClassifier(), DataLoader(union, batch_size=16,
+                                                                                     collate_fn=batch_collate))
+
+
+def test_swapped_make_union_arguments_warn() -> None:
+    expert, supp, _ = label_noise_problem()
+    with pytest.warns(UserWarning, match="trusted set .* is larger than the supplementary"):
+        make_union(supp, expert)
