@@ -64,7 +64,7 @@ def fingerprint(dataset: Dataset[Any], probes: int = 256) -> dict[str, Any]:
         h.update(str(k).encode())
         if isinstance(v, Tensor):
             h.update(str(v.dtype).encode() + str(tuple(v.shape)).encode())
-            h.update(v.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy())
+            h.update(v.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().data)
         else:
             h.update(repr(v).encode())
     return {"n": n, "hash": h.hexdigest()}
