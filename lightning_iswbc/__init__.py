@@ -14,7 +14,7 @@ from lightning_iswbc.discriminator import (
     TargetEmbedding,
 )
 from lightning_iswbc.module import HasFeatures, HasLogProb, weighted_mean
-from lightning_iswbc.sampler import ImportanceWeightedSampler
+from lightning_iswbc.sampler import ImportanceWeightedSampler, SeededShuffleSampler
 
 __version__ = "0.1.0"
 
@@ -29,6 +29,7 @@ __all__ = [
     "ImportanceWeightedSampler",
     "OneHotEmbedding",
     "RandomProjectionEmbedding",
+    "SeededShuffleSampler",
     "TargetEmbedding",
     "TensorDictDataset",
     "UnionDataset",

@@ -21,6 +21,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset, default_collate
@@ -34,6 +35,19 @@ __all__ = [
 ]
 
 Sample = dict[str, Any]
+
+
+class _Batch(dict):
+    """A batch from ``__getitems__``: a dict that says how to collate it when asked for sample 0."""
+
+    def __missing__(self, key: Any) -> Any:
+        if isinstance(key, int):
+            raise KeyError(
+                f"{key}: this batch is already collated (a TensorDictDataset or make_union answers a whole batch "
+                "at once), but the DataLoader's collate_fn treats it as a list of samples. Build the loader with "
+                "DataLoader(..., collate_fn=lightning_iswbc.batch_collate)"
+            )
+        raise KeyError(key)
 
 
 class TensorDictDataset(Dataset[Sample]):
@@ -61,7 +75,8 @@ class TensorDictDataset(Dataset[Sample]):
         lengths = {k: len(v) for k, v in tensors.items()}
         if len(set(lengths.values())) != 1:
             raise ValueError(f"all tensors should have the same length, got {lengths}")
-        self.tensors = {k: torch.as_tensor(v) for k, v in tensors.items()}
+        # NumPy's float64 becomes torch's default dtype (float32), as it would in a float32 module.
+        self.tensors = {k: _as_tensor(v) for k, v in tensors.items()}
         for k, v in self.tensors.items():
             if v.is_floating_point() and not torch.isfinite(v).all():
                 raise ValueError(f"`{k}` holds NaN or inf values; clean or drop those samples first")
@@ -75,7 +90,13 @@ class TensorDictDataset(Dataset[Sample]):
 
     def __getitems__(self, indices: Sequence[int] | Tensor) -> Sample:
         idx = torch.as_tensor(indices, dtype=torch.long)
-        return {k: v[idx] for k, v in self.tensors.items()}
+        return _Batch({k: v[idx] for k, v in self.tensors.items()})
+
+
+def _as_tensor(v: Any) -> Tensor:
+    if isinstance(v, np.ndarray) and v.dtype == np.float64:
+        return torch.as_tensor(v, dtype=torch.get_default_dtype())
+    return torch.as_tensor(v)
 
 
 def batch_collate(batch: Sample | list[Sample]) -> Sample:

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Sampler
 
-__all__ = ["ImportanceWeightedSampler"]
+__all__ = ["ImportanceWeightedSampler", "SeededShuffleSampler"]
 
 
 class ImportanceWeightedSampler(Sampler[int]):
@@ -116,3 +116,39 @@ class ImportanceWeightedSampler(Sampler[int]):
         self.weights = torch.empty(0, dtype=torch.float64)
         self.set_weights(state["weights"])
         self.set_epoch(state["epoch"])
+
+
+class SeededShuffleSampler(Sampler[int]):
+    """A fresh permutation of ``range(n)`` every epoch, a pure function of ``(seed, epoch)``.
+
+    Use it instead of ``shuffle=True`` when a resumed run must reproduce the uninterrupted one:
+    Lightning's default ``RandomSampler`` draws from the global RNG, whose state a checkpoint
+    does not restore, so after a resume the batches (and with them the joint schedule's weights
+    and the learner's parameters) differ. Lightning calls :meth:`set_epoch` before each epoch;
+    under DDP it wraps the sampler so that every rank shards the same permutation.
+
+    Args:
+        n: dataset length.
+        seed: base seed.
+
+    Example:
+        >>> s = SeededShuffleSampler(5, seed=0)
+        >>> sorted(s) == list(range(5)), list(s) == list(s)
+        (True, True)
+    """
+
+    def __init__(self, n: int, seed: int = 0) -> None:
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"`n` should be a positive integer (the dataset length), got {n!r}")
+        self.n, self.seed, self.epoch = n, int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __iter__(self) -> Iterator[int]:
+        state = np.random.SeedSequence([self.seed, self.epoch, 1]).generate_state(2, dtype=np.uint32)
+        g = torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+        yield from torch.randperm(self.n, generator=g).tolist()
+
+    def __len__(self) -> int:
+        return self.n

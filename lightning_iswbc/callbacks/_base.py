@@ -309,6 +309,11 @@ class WeightingCallback(Callback):
                 "number; pass target_embedding='onehot' (or 'random_projection' for many classes). If they are "
                 "continuous values, store them as floats"
             )
+        if spec != "identity" and y0.dim() > 0:
+            raise ValueError(
+                f"target_embedding={spec!r} needs class indices (one integer per sample), but `{self.target_key}` "
+                f"has per-sample shape {tuple(y0.shape)}; convert one-hot or probability labels with labels.argmax(-1)"
+            )
         if spec != "identity" and num_classes is None:
             num_classes = self._infer_num_classes()
         y = torch.as_tensor(self.expert[0][self.target_key])
@@ -319,8 +324,17 @@ class WeightingCallback(Callback):
         """1 + the largest target in the union (one tensor op for tensor unions)."""
         tensors = getattr(self.union, "tensors", None)
         if tensors is not None:
-            return int(tensors[self.target_key].max()) + 1
-        return max(int(torch.as_tensor(self.union[i][self.target_key]).max()) for i in range(len(self.union))) + 1
+            y = tensors[self.target_key]
+        else:
+            y = torch.stack([torch.as_tensor(self.union[i][self.target_key]) for i in range(len(self.union))])
+        bad = ~torch.isfinite(y.double()) | (y.double() < 0) | (y.double() != y.double().round())
+        if bool(bad.any()):
+            i = int(bad.reshape(-1).nonzero()[0])
+            raise ValueError(
+                f"class labels `{self.target_key}` should be non-negative integers, but union sample {i} has "
+                f"{y.reshape(-1)[i].item()}: drop or fix that sample (or pass `num_classes` and integer labels)"
+            )
+        return int(y.max()) + 1
 
     def _step_generator(self, *tags: int) -> torch.Generator:
         """A generator that is a pure function of (seed, rank, tags): resume needs no RNG state."""

@@ -86,3 +86,47 @@ def test_swapped_make_union_arguments_warn() -> None:
     expert, supp, _ = label_noise_problem()
     with pytest.warns(UserWarning, match="trusted set .* is larger than the supplementary"):
         make_union(supp, expert)
+
+
+def test_a_loader_without_batch_collate_names_it() -> None:
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    with pytest.raises(KeyError, match="collate_fn=lightning_iswbc.batch_collate"):
+        next(iter(DataLoader(union, batch_size=8)))
+
+
+def test_float64_numpy_inputs_become_float32() -> None:
+    import numpy as np
+
+    union = make_union({"obs": np.zeros((2, 3)), "action": np.zeros((2, 1))}, {"obs": np.ones((4, 3)),
+                                                                              "action": np.ones((4, 1))})  # fmt: skip
+    batch = next(iter(DataLoader(union, batch_size=8, collate_fn=batch_collate)))
+    assert batch["obs"].dtype == torch.float32 and batch["action"].dtype == torch.float32
+
+
+def test_one_hot_labels_and_nan_labels_name_the_fix() -> None:
+    expert, supp, _ = label_noise_problem()
+    one_hot = {k: (nn.functional.one_hot(v, 2) if k == "action" else v) for k, v in expert.items()}
+    union = make_union(one_hot, {k: (nn.functional.one_hot(v, 2) if k == "action" else v) for k, v in supp.items()})
+    cb = DiscriminatorCallback(one_hot, union, target_embedding="onehot", estimator="paper", schedule="joint")
+    with pytest.raises(ValueError, match=r"per-sample shape \(2,\).*argmax\(-1\)"):
+        quiet_trainer(max_steps=1, callbacks=[cb]).fit(TinyClassifier(), DataLoader(union, batch_size=16,
+                                                                                     collate_fn=batch_collate))
+
+    class Listed(torch.utils.data.Dataset):
+        def __init__(self, obs: torch.Tensor, y: list[float]) -> None:
+            self.obs, self.y = obs, y
+
+        def __len__(self) -> int:
+            return len(self.y)
+
+        def __getitem__(self, i: int) -> dict:
+            return {"obs": self.obs[i], "action": torch.tensor(self.y[i])}
+
+    labels = [float(v) for v in supp["action"]]
+    labels[5] = float("nan")
+    e = Listed(expert["obs"], [float(v) for v in expert["action"]])
+    union = make_union(e, Listed(supp["obs"], labels))
+    cb = DiscriminatorCallback(e, union, target_embedding="onehot", estimator="paper", schedule="joint")
+    with pytest.raises(ValueError, match="non-negative integers, but union sample 69 has nan"):
+        quiet_trainer(max_steps=1, callbacks=[cb]).fit(TinyClassifier(), DataLoader(union, batch_size=16))

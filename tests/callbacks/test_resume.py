@@ -10,17 +10,19 @@ from helpers import TinyClassifier, label_noise_problem, quiet_trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union
+from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, SeededShuffleSampler, batch_collate, make_union
 
 
-def run(out: Path, epochs: int, schedule: str, resampling: bool, ckpt: Path | None = None):  # type: ignore[no-untyped-def]
+def run(out: Path, epochs: int, schedule: str, resampling: bool, ckpt: Path | None = None,  # type: ignore[no-untyped-def]
+        shuffle: bool = False):  # fmt: skip
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=192, seed=1) if resampling else None
     cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule=schedule, pretrain_steps=30,
                                hidden_sizes=(16,), batch_size=32, gradient_penalty="interpolates", sampler=sampler)
     model = TinyClassifier()
-    loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, sampler=sampler, shuffle=False)
+    order = SeededShuffleSampler(len(union), seed=5) if shuffle else sampler
+    loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, sampler=order, shuffle=False)
     trainer = quiet_trainer(max_epochs=epochs, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
                             enable_checkpointing=True)
     trainer.fit(model, loader, ckpt_path=ckpt)
@@ -70,3 +72,16 @@ def test_resume_with_other_data_is_refused_by_name(tmp_path: Path, change: str) 
     part = "expert" if change == "other_trusted" else "union"
     with pytest.raises(ValueError, match=f"written for another {part}.*Resume with the same data"):
         fit(e2, s2, tmp_path / "b", ckpt=tmp_path / "a" / "last.ckpt")
+
+
+def test_resume_with_the_seeded_shuffle_is_exact(tmp_path: Path) -> None:
+    # shuffle=True draws from the global RNG, which a checkpoint does not restore; this sampler
+    # is a pure function of (seed, epoch).
+    cb_full, model_full, _ = run(tmp_path / "full", 4, "joint", False, shuffle=True)
+    run(tmp_path / "part", 2, "joint", False, shuffle=True)
+    cb_res, model_res, _ = run(tmp_path / "res", 4, "joint", False, ckpt=tmp_path / "part" / "last.ckpt", shuffle=True)
+    assert cb_full.weights is not None and cb_res.weights is not None
+    assert torch.equal(cb_full.weights, cb_res.weights)
+    for a, b in zip(model_full.parameters(), model_res.parameters()):
+        assert torch.equal(a, b)
+    assert len(model_res.seen_weights) * 2 == len(model_full.seen_weights)
