@@ -243,11 +243,15 @@ def _trusted_count(ctx: FitContext, folds: int) -> int:
     return min(folds, n_e)
 
 
+def _xy(ctx: FitContext, b: dict[str, Any]) -> tuple[Tensor, Tensor]:
+    """A union batch's encoded, flattened ``x`` ``[B, d]`` and raw ``y`` ``[B, ...]`` on the device."""
+    x = ctx.encode(b[ctx.input_key].to(ctx.device)).float()
+    return x.reshape(len(x), -1), torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+
+
 def _batch(ctx: FitContext, idx: Tensor) -> tuple[Tensor, Tensor]:
     """Encoded ``x`` ``[M, B, d]`` and raw ``y`` ``[M, B, ...]`` at union indices ``idx`` ``[M, B]``."""
-    b = fetch_batch(ctx.union, idx.reshape(-1))
-    x = ctx.encode(b[ctx.input_key].to(ctx.device)).float()
-    y = torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+    x, y = _xy(ctx, fetch_batch(ctx.union, idx.reshape(-1)))
     return x.reshape(*idx.shape, -1), y.reshape(*idx.shape, *y.shape[1:])
 
 
@@ -440,8 +444,7 @@ class CrossFitDiscriminator(RatioEstimator):
         members = ens.net.members
 
         def chunk(b: dict[str, Any]) -> Tensor:
-            x = ctx.encode(b[ctx.input_key].to(ctx.device)).float().reshape(len(b[ctx.input_key]), -1)
-            y = torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+            x, y = _xy(ctx, b)
             z = self._z(ctx, x.unsqueeze(0), y.unsqueeze(0)).expand(members, -1, -1)
             return ens.net(z).squeeze(-1).T
 
@@ -539,8 +542,7 @@ class ConditionalRatio(RatioEstimator):
         members = folds
 
         def chunk(b: dict[str, Any]) -> Tensor:
-            x = ctx.encode(b[ctx.input_key].to(ctx.device)).float().reshape(len(b[ctx.input_key]), -1)
-            y = torch.as_tensor(b[ctx.target_key]).to(ctx.device)
+            x, y = _xy(ctx, b)
             x = x.unsqueeze(0).expand(members, -1, -1)
             m, c = net(x, j._z(ctx, x, y.unsqueeze(0).expand(members, *y.shape)))
             return torch.cat([m, c]).T
@@ -647,9 +649,9 @@ class FactorisedClassifierRatio(RatioEstimator):
         m, t = ens.net.members, len(temps)
 
         def lp(b: dict[str, Any]) -> Tensor:
-            x = ctx.encode(b[ctx.input_key].to(ctx.device)).float().reshape(len(b[ctx.input_key]), -1)
+            x, y = _xy(ctx, b)
             out = ens.net(x.unsqueeze(0).expand(m, *x.shape))
-            y = torch.as_tensor(b[ctx.target_key]).to(out.device).reshape(-1).long()
+            y = y.reshape(-1).long()
             scaled = torch.log_softmax(out.unsqueeze(-2) / temps[:, None], -1)  # [M, B, T, C]
             idx = y.view(1, -1, 1, 1).expand(m, -1, t, 1)
             return scaled.gather(-1, idx).squeeze(-1).reshape(m, -1, t).permute(1, 0, 2).reshape(-1, m * t)
