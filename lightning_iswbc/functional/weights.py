@@ -118,10 +118,10 @@ def self_normalize(weights: Tensor) -> Tensor:
         >>> self_normalize(torch.tensor([1.0, 3.0]))
         tensor([0.5000, 1.5000])
     """
-    mean = weights.mean()
+    mean = weights.double().mean()  # float64: a float32 sum of many large ratios would overflow
     if not mean > 0:
         raise ValueError("cannot self-normalise: every weight is zero")
-    return weights / mean
+    return (weights.double() / mean).to(weights.dtype)
 
 
 def effective_sample_size(weights: Tensor) -> Tensor:
