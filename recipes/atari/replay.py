@@ -90,10 +90,16 @@ def read_checkpoint(directory: str, ckpt: int, first: int | None = None) -> dict
         if not os.path.exists(p):
             have = sorted(os.listdir(directory)) if os.path.isdir(directory) else []
             raise FileNotFoundError(f"no {os.path.basename(p)} in {directory!r} (found: {have[:12]})")
-        with gzip.open(p, "rb") as f:
-            a = np.load(f, allow_pickle=False)
+        try:
+            with gzip.open(p, "rb") as f:
+                a = np.load(f, allow_pickle=False)
+        except (OSError, EOFError, ValueError) as err:  # truncated gzip, not .npy, or pickled objects
+            raise ValueError(f"{p} is not a readable gzipped .npy array (truncated, or pickled objects, "
+                             f"which are never loaded): {err}") from err  # fmt: skip
         out[k] = a[:first] if first is not None else a
     n = len(out["observation"])
+    if n == 0:
+        raise ValueError(f"checkpoint {ckpt} in {directory!r} holds no frames")
     if out["observation"].ndim != 3 or out["observation"].dtype != np.uint8:
         raise ValueError(
             f"observations should be uint8 [n, 84, 84] single frames, got {out['observation'].dtype} "

@@ -204,13 +204,34 @@ def load_hdf5(path: str | Path) -> list[Trajectory]:
     """
     import h5py
 
-    with h5py.File(path, "r") as f:
-        obs = np.asarray(f["observations"], np.float32)
-        act = np.asarray(f["actions"], np.float32)
-        rew = np.asarray(f["rewards"], np.float32).reshape(-1)
-        term = np.asarray(f["terminals"], bool).reshape(-1)
-        tout = np.asarray(f["timeouts"], bool).reshape(-1) if "timeouts" in f else np.zeros_like(term)
-        nxt = np.asarray(f["next_observations"], np.float32) if "next_observations" in f else None
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no HDF5 file at {path}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise ValueError(f"{path} is not a readable HDF5 file (truncated or another format?): {err}") from err
+    with f:
+        missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
+        if missing:
+            raise KeyError(f"{path} lacks the D4RL keys {missing} (it has {sorted(f.keys())[:20]})")
+        try:
+            obs = np.asarray(f["observations"], np.float32)
+            act = np.asarray(f["actions"], np.float32)
+            rew = np.asarray(f["rewards"], np.float32).reshape(-1)
+            term = np.asarray(f["terminals"], bool).reshape(-1)
+            tout = np.asarray(f["timeouts"], bool).reshape(-1) if "timeouts" in f else np.zeros_like(term)
+            nxt = np.asarray(f["next_observations"], np.float32) if "next_observations" in f else None
+        except (TypeError, ValueError, OSError) as err:
+            raise ValueError(f"{path}: a D4RL column is not numeric or cannot be read ({err})") from err
+    lengths = {"observations": len(obs), "actions": len(act), "rewards": len(rew), "terminals": len(term),
+               "timeouts": len(tout)} | ({"next_observations": len(nxt)} if nxt is not None else {})  # fmt: skip
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"{path}: the D4RL columns should have one length, got {lengths}")
+    if len(obs) == 0:
+        raise ValueError(f"{path} holds no transitions")
+    if obs.ndim != 2 or act.ndim != 2:
+        raise ValueError(f"{path}: observations and actions should be 2-D [n, dim], got {obs.shape} and {act.shape}")
     cols = {"obs": obs, "action": act, "reward": rew, "terminal": term}
     if nxt is not None:
         return split_episodes(cols | {"next_obs": nxt}, term | tout)

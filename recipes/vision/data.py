@@ -153,6 +153,8 @@ def image_folder(root: str | Path, classes: Sequence[str] | None = None, group: 
             images.append(str(p))
             labels.append(y)
             ids.append(p.relative_to(root).as_posix())
+    if not images:
+        raise ValueError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) under the class folders of {root}")
     return ImageSet(images, np.array(labels), ids, [group or root.name] * len(images), classes)
 
 
