@@ -461,14 +461,20 @@ class ConditionalRatio(RatioEstimator):
 
     Two ways to estimate it:
 
-    - ``residual=True`` (default): per fold one marginal discriminator ``m(x)`` and one residual
+    - ``residual=False`` (default): two cross-fitted discriminators, joint and marginal, and the
+      difference of their logits. Both memorise the same trusted states, and the difference
+      cancels that: the weights do not follow the states (correlation 0.03 between the log-weight
+      and the marginal logit on Walker2d's clean samples). Far from the trusted states both
+      logits are very negative and their difference is noise: on Hopper expert & random the
+      random transitions are not found (AUC 0.62).
+    - ``residual=True``: per fold one marginal discriminator ``m(x)`` and one residual
       ``c(x, y)``, fitted together so that ``stopgrad(m(x)) + c(x, y)`` is the joint
-      discriminator; ``c`` is the conditional log-ratio. Where ``m`` already tells the states
-      apart, ``c`` only has to say whether the action is the expert's.
-    - ``residual=False``: two separate cross-fitted discriminators, joint and marginal, and their
-      difference. Far from the trusted states both logits are very negative and their
-      difference is noise (measured on Hopper expert & random: random transitions got the
-      weight of clean ones, AUC 0.62 against the residual form's 0.94).
+      discriminator; ``c`` is the log-ratio. It finds the random transitions of expert & random
+      (Hopper AUC 0.90, Walker2d 0.92) but ``c`` keeps part of the state ratio (correlation 0.83
+      on Walker2d noisy expert): it weights the learner towards the trusted *states*, and
+      Walker2d noisy expert scored 1317 ± 1076 against the division's 2810 ± 320. Dividing out a
+      fitted per-state normaliser ``E_U[exp c | x]`` removed part of that (0.49) but gave random
+      transitions the weight of clean ones again, so it is not offered.
 
     Args:
         marginal_power: α in ``[0, 1]``.
@@ -476,27 +482,24 @@ class ConditionalRatio(RatioEstimator):
         marginal_floor: ``residual=False`` only: divide by the state ratio only down to this value
             (0: everywhere).
         residual: see above.
-        stop_on_heldout: ``residual=True`` only: keep the step (checked every ``check_every``)
-            with the lowest held-out joint log-loss. Measured on Hopper it stops at the start
-            (held-out log-loss never falls below chance with 40 trusted samples) and loses the
-            ranking (AUC 0.53), so it is off.
         **kwargs: passed to the :class:`CrossFitDiscriminator` s (folds, steps, batch_size, ...),
             with these defaults: ``steps=300``, ``hidden_sizes=(64, 64)``, ``weight_decay=1e-2``
-            (chosen on the MuJoCo recipe's data by AUC and ESS; bigger or longer-trained nets
-            memorise the trusted set and concentrate the weights).
+            (chosen on the MuJoCo recipe's data by AUC, ESS and the memorisation gauge; the
+            previous 1 000 steps of 256-256 nets memorised the trusted set, gauge 4 000–20 000,
+            and took 75–155 s instead of about 5 s).
     """
 
     name = "conditional"
 
     def __init__(self, marginal_power: float = 0.0, max_log_ratio: float = math.log(20.0), marginal_floor: float = 0.0,
-                 residual: bool = True, stop_on_heldout: bool = False, **kwargs: Any) -> None:  # fmt: skip
+                 residual: bool = False, **kwargs: Any) -> None:  # fmt: skip
         super().__init__()
         if not 0.0 <= marginal_power <= 1.0:
             raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
         if marginal_floor < 0:
             raise ValueError(f"`marginal_floor` should be >= 0, got {marginal_floor}")
         self.marginal_power, self.max_log_ratio, self.marginal_floor = marginal_power, max_log_ratio, marginal_floor
-        self.residual, self.stop_on_heldout = residual, stop_on_heldout
+        self.residual = residual
         kwargs = {"steps": 300, "hidden_sizes": (64, 64), "weight_decay": 1e-2, **kwargs}
         self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
         self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
@@ -513,20 +516,7 @@ class ConditionalRatio(RatioEstimator):
         trusted, ones = is_e.float(), torch.ones(len(is_e))
         bce = nn.functional.binary_cross_entropy_with_logits
         net = cast(_MarginalResidual, ens.net)
-        held = [_batch(ctx, h) for h in j._holdout(ens, is_e)]
-        best_loss, best_step = float("inf"), 0
-        best = [p.detach().clone() for p in ens.net.parameters()]
-        for s in range(j.steps + 1):
-            if self.stop_on_heldout and (s % j.check_every == 0 or s == j.steps):
-                with torch.no_grad():  # the joint m + c on each member's own held-out fold
-                    (me, ce), (mu, cu) = (net(x, j._z(ctx, x, y)) for x, y in held)
-                    loss_h = float(bce(me + ce, torch.ones_like(me)) + bce(mu + cu, torch.zeros_like(mu)))
-                if loss_h < best_loss:
-                    best_loss, best_step = loss_h, s
-                    for b, p in zip(best, ens.net.parameters()):
-                        b.copy_(p.detach())
-            if s == j.steps:
-                break
+        for s in range(j.steps):
             g = ens.generator(s)
             ie, iu = ens.draw([trusted], j.batch_size, g), ens.draw([ones], j.batch_size, g)
             (xe, ye), (xu, yu) = _batch(ctx, ie), _batch(ctx, iu)
@@ -535,10 +525,6 @@ class ConditionalRatio(RatioEstimator):
             loss = bce(me, torch.ones_like(me)) + bce(mu, torch.zeros_like(mu))
             loss = loss + bce(me.detach() + ce, torch.ones_like(ce)) + bce(mu.detach() + cu, torch.zeros_like(cu))
             ens.step(loss / 2)
-        if self.stop_on_heldout:
-            with torch.no_grad():
-                for b, p in zip(best, ens.net.parameters()):
-                    p.copy_(b)
         members = folds
 
         def chunk(b: dict[str, Any]) -> Tensor:
@@ -558,8 +544,6 @@ class ConditionalRatio(RatioEstimator):
                                                     + bce(lm, torch.zeros_like(lm))),  # fmt: skip
             "disc/memorisation": _gauge(ens.in_fold(per, 1), lc, is_e_d),
         }
-        if self.stop_on_heldout:
-            self.diagnostics["disc/steps_kept"] = float(best_step)
         self._fits += 1
         return (lc + self.marginal_power * lm).clamp(max=self.max_log_ratio)
 
