@@ -78,7 +78,8 @@ class TensorDictDataset(Dataset[Sample]):
         # NumPy's float64 becomes torch's default dtype (float32), as it would in a float32 module.
         self.tensors = {k: _as_tensor(v) for k, v in tensors.items()}
         for k, v in self.tensors.items():
-            if v.is_floating_point() and not torch.isfinite(v).all():
+            # In chunks of rows: a whole-tensor check would allocate a mask as large as the data.
+            if v.is_floating_point() and any(not torch.isfinite(c).all() for c in v.split(1 << 18)):
                 raise ValueError(f"`{k}` holds NaN or inf values; clean or drop those samples first")
         self._len = next(iter(lengths.values()))
 
@@ -148,6 +149,35 @@ class UnionDataset(Dataset[Sample]):
                 )
             self.is_corrupted = torch.cat([torch.zeros(n_e, dtype=torch.bool), flags])
         _check_compatible(expert[0], supplementary[0] if n_s else None)
+        # Whole batches at once when both sources can (a DataLoader then asks for them; see
+        # batch_collate). Not for subclasses that bring their own.
+        if "__getitems__" not in type(self).__dict__ and all(
+            callable(getattr(d, "__getitems__", None)) for d in (expert, supplementary)
+        ):
+            self.__getitems__ = self._getitems
+
+    def _getitems(self, indices: Sequence[int] | Tensor) -> Sample:
+        idx = torch.as_tensor(indices, dtype=torch.long)
+        idx = torch.where(idx < 0, idx + len(self), idx)
+        is_e = idx < self.num_expert
+        parts = [(is_e, fetch_batch(self.expert, idx[is_e])) if bool(is_e.any()) else None,
+                 (~is_e, fetch_batch(self.supplementary, idx[~is_e] - self.num_expert)) if bool((~is_e).any()) else None]
+        present = [p for p in parts if p is not None]
+        out: dict[str, Any] = {}
+        for k in present[0][1]:
+            first = present[0][1][k]
+            if isinstance(first, Tensor):
+                out[k] = first.new_empty((len(idx), *first.shape[1:]))
+                for mask, b in present:
+                    out[k][mask] = b[k]
+            else:  # lists (strings, paths) from default_collate
+                merged: list[Any] = [None] * len(idx)
+                for mask, b in present:
+                    for pos, v in zip(mask.nonzero().reshape(-1).tolist(), b[k]):
+                        merged[pos] = v
+                out[k] = merged
+        out["index"], out["is_expert"] = idx, is_e
+        return _Batch(out)
 
     def __len__(self) -> int:
         return len(self.is_expert)
@@ -193,7 +223,8 @@ def make_union(
 
     Returns:
         A :class:`UnionDataset`; a :class:`TensorDictDataset` as well when both inputs
-        are tensors, so batches are fetched with one indexing operation.
+        are tensors (up to 1 GiB together; larger ones, e.g. memory-mapped, are indexed in
+        place, never copied), so batches are fetched with one indexing operation.
 
     Raises:
         ValueError: on an empty expert set, keys or per-sample shapes that differ
@@ -216,9 +247,17 @@ def make_union(
             stacklevel=2,
         )
     flags = None if is_corrupted is None else torch.as_tensor(is_corrupted, dtype=torch.bool)
-    if isinstance(e, TensorDictDataset) and isinstance(s, TensorDictDataset):
+    if isinstance(e, TensorDictDataset) and isinstance(s, TensorDictDataset) and _nbytes(e) + _nbytes(s) <= _CONCAT_BYTES:
         return _TensorUnion(e, s, flags)
+    # Large (e.g. memory-mapped) tensors are not copied into one: the union indexes both in place.
     return UnionDataset(e, s, flags)
+
+
+_CONCAT_BYTES = 1 << 30  # unions up to 1 GiB are stored concatenated (one index op per key)
+
+
+def _nbytes(ds: TensorDictDataset) -> int:
+    return sum(t.numel() * t.element_size() for t in ds.tensors.values())
 
 
 def _length(ds: Dataset[Sample], name: str) -> int:

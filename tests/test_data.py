@@ -70,3 +70,19 @@ def test_reserved_keys_and_unequal_lengths() -> None:
         make_union({"index": torch.zeros(2)}, {"index": torch.zeros(2)})
     with pytest.raises(ValueError, match="same length"):
         TensorDictDataset({"a": torch.zeros(2), "b": torch.zeros(3)})
+
+
+def test_a_large_union_indexes_its_sources_in_place(monkeypatch: pytest.MonkeyPatch) -> None:
+    import lightning_iswbc.data as data
+
+    monkeypatch.setattr(data, "_CONCAT_BYTES", 0)  # every tensor union counts as large
+    e = {"x": torch.arange(6.0).reshape(3, 2), "y": torch.tensor([0, 1, 2])}
+    s = {"x": torch.arange(10.0, 20.0).reshape(5, 2), "y": torch.tensor([3, 4, 5, 6, 7])}
+    u = make_union(e, s)
+    assert not hasattr(u, "tensors")  # not concatenated
+    b = u.__getitems__([4, 0, 7, 2])
+    assert b["y"].tolist() == [4, 0, 7, 2] and b["is_expert"].tolist() == [False, True, False, True]
+    assert b["index"].tolist() == [4, 0, 7, 2]
+    assert torch.equal(b["x"][0], s["x"][1])
+    loader = torch.utils.data.DataLoader(u, batch_size=4, collate_fn=batch_collate)
+    assert [bb["index"].tolist() for bb in loader] == [[0, 1, 2, 3], [4, 5, 6, 7]]

@@ -325,8 +325,10 @@ class WeightingCallback(Callback):
         tensors = getattr(self.union, "tensors", None)
         if tensors is not None:
             y = tensors[self.target_key]
-        else:
-            y = torch.stack([torch.as_tensor(self.union[i][self.target_key]) for i in range(len(self.union))])
+        else:  # in chunks, whole batches at a time where the union can
+            n = len(self.union)
+            y = torch.cat([torch.as_tensor(fetch_batch(self.union, torch.arange(lo, min(n, lo + 65536)))[self.target_key])
+                           for lo in range(0, n, 65536)])  # fmt: skip
         bad = ~torch.isfinite(y.double()) | (y.double() < 0) | (y.double() != y.double().round())
         if bool(bad.any()):
             i = int(bad.reshape(-1).nonzero()[0])

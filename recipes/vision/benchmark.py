@@ -41,7 +41,7 @@ class Config:
         data_root: DomainNet's root, or ``None`` for the stand-in.
         out: output folder.
         seeds: one run per seed (classifier, discriminator, data order); the split is fixed.
-        methods: subset of ``bc, nbcu, dwbc, iswbc``.
+        methods: subset of ``bc, nbcu, dwbc, iswbc, iswbc_xfit``.
         domains: trusted domains (columns); default: all six.
         split_seed: seed of the 80/20 split (fixed across seeds, as in the paper).
         backbone: the frozen feature extractor.
@@ -117,8 +117,9 @@ def main(cfg: Config) -> str:
                 if (name, trusted, method, str(seed)) in done:
                     continue
                 r = run_method(method, part["e"], part["s"], part["t"], len(images.classes), cfg.train, seed)
-                if r.weights is not None and method == "iswbc":
-                    np.savez(cfg.out / "weights" / f"{trusted}_seed{seed}.npz", weights=r.weights.numpy(),
+                if r.weights is not None and method.startswith("iswbc"):
+                    suffix = "" if method == "iswbc" else f"_{method}"
+                    np.savez(cfg.out / "weights" / f"{trusted}_seed{seed}{suffix}.npz", weights=r.weights.numpy(),
                              sources=sources)
                 row = {"dataset": name, "trusted": trusted, "method": method, "seed": seed,
                        "accuracy": f"{r.accuracy:.4f}", "n_trusted": int(e.sum()), "n_supplementary": int(s.sum()),

@@ -18,7 +18,7 @@ PAPER_TABLE4 = {
 """The paper's Table 4: test accuracy (%) per trusted domain (clipart, infograph, painting,
 quickdraw, real, sketch) and the average; its ± values are all <= 0.09."""
 
-METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc": "ISW-BC"}
+METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc": "ISW-BC", "iswbc_xfit": "ISW-BC, default estimator"}
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:

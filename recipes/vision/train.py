@@ -29,7 +29,7 @@ from lightning_iswbc import (
     weighted_mean,
 )
 
-METHODS = ("bc", "nbcu", "dwbc", "iswbc")
+METHODS = ("bc", "nbcu", "dwbc", "iswbc", "iswbc_xfit")
 """Methods of the tables, in the paper's row order (DemoDICE has no classification form)."""
 
 
@@ -174,6 +174,9 @@ def _sgd_kwargs(cfg: TrainConfig) -> dict[str, float]:
 def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_classes: int, cfg: TrainConfig,
                         seed: int):  # noqa: ANN001, ANN202
     steps = cfg.disc_epochs * math.ceil(len(union) / cfg.batch_size)
+    if method == "iswbc_xfit":  # the callback's default estimator (cross-fitted factorised heads) on the features
+        return DiscriminatorCallback(expert, union, input_key="features", target_key="label", target_embedding="onehot",
+                                     num_classes=num_classes, clip_max=cfg.clip_max, seed=seed)  # fmt: skip
     if method == "iswbc":
         if cfg.disc_input not in ("features", "classifier"):
             raise ValueError(f"`disc_input` should be 'features' or 'classifier', got {cfg.disc_input!r}")
@@ -205,7 +208,9 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
     """Train one classifier and return its test accuracy (and the weights, if any).
 
     Args:
-        method: ``"bc"`` (trusted only), ``"nbcu"`` (union, weight 1), ``"iswbc"``, ``"dwbc"``.
+        method: ``"bc"`` (trusted only), ``"nbcu"`` (union, weight 1), ``"iswbc"`` (the paper's
+            discriminator), ``"iswbc_xfit"`` (the callback's default, cross-fitted factorised
+            estimator on the features), ``"dwbc"``.
         expert, supplementary, test: dicts with ``features [n, d]`` and ``label [n]``.
         num_classes: number of labels.
         cfg: settings.
