@@ -1,7 +1,7 @@
 """Worker for the 2-process DDP test (run as a script; Lightning re-launches it per rank).
 
 Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
-With ISWBC_ESTIMATOR=factorised the callback uses the cross-fitted factorised estimator,
+With ISWBC_ESTIMATOR=factorised (or conditional) the callback uses that cross-fitted estimator,
 refitted every epoch, instead of the paper's joint discriminator.
 Each rank writes OUT_DIR/rank{r}.pt with the union weights, the indices it trained on per
 epoch, the sampler's global draw per epoch, and the final parameters.
@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from helpers import TinyClassifier, label_noise_problem  # noqa: E402
 
 from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union  # noqa: E402
-from lightning_iswbc.estimators import FactorisedClassifierRatio  # noqa: E402
+from lightning_iswbc.estimators import ConditionalRatio, FactorisedClassifierRatio  # noqa: E402
 
 
 class Recorder(TinyClassifier):
@@ -48,8 +48,10 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
-    if os.environ.get("ISWBC_ESTIMATOR") == "factorised":
-        est = FactorisedClassifierRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+    if os.environ.get("ISWBC_ESTIMATOR") in ("factorised", "conditional"):
+        est = (FactorisedClassifierRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+               if os.environ["ISWBC_ESTIMATOR"] == "factorised"
+               else ConditionalRatio(folds=3, steps=20, batch_size=16, hidden_sizes=(8,)))
         cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator=est, schedule="refresh",
                                    refresh_every_n_epochs=1, sampler=sampler)
     else:

@@ -189,10 +189,13 @@ def test_residual_conditional_ratio_finds_wrong_actions_away_from_the_trusted_st
     assert ratio[True] < 0.6 and ratio[True] < ratio[False] - 0.1
 
 
-def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None):  # type: ignore[no-untyped-def]
+def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None,  # type: ignore[no-untyped-def]
+                  name: str = "factorised"):  # fmt: skip
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
-    est = FactorisedClassifierRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
+    est = (FactorisedClassifierRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
+           if name == "factorised" else
+           ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,), residual=name == "residual"))  # fmt: skip
     cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator=est, schedule=schedule,
                                refresh_every_n_epochs=2)  # fmt: skip
     model = TinyClassifier()
@@ -203,11 +206,12 @@ def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = Non
     return cb, model
 
 
-@pytest.mark.parametrize("schedule", ["pretrain", "refresh"])
-def test_estimator_resume_is_exact(tmp_path: Path, schedule: str) -> None:
-    cb_full, model_full = run_resumable(tmp_path / "full", 4, schedule)
-    run_resumable(tmp_path / "part", 3, schedule)
-    cb_res, model_res = run_resumable(tmp_path / "res", 4, schedule, ckpt=tmp_path / "part" / "last.ckpt")
+@pytest.mark.parametrize(("schedule", "name"), [("pretrain", "factorised"), ("refresh", "factorised"),
+                                                 ("refresh", "conditional"), ("refresh", "residual")])
+def test_estimator_resume_is_exact(tmp_path: Path, schedule: str, name: str) -> None:
+    cb_full, model_full = run_resumable(tmp_path / "full", 4, schedule, name=name)
+    run_resumable(tmp_path / "part", 3, schedule, name=name)
+    cb_res, model_res = run_resumable(tmp_path / "res", 4, schedule, ckpt=tmp_path / "part" / "last.ckpt", name=name)
     assert cb_full.weights is not None and cb_res.weights is not None
     assert torch.equal(cb_full.weights, cb_res.weights)
     assert cb_res._num_fits == cb_full._num_fits == (1 if schedule == "pretrain" else 3)
