@@ -469,10 +469,11 @@ class ConditionalRatio(RatioEstimator):
       random transitions are not found (AUC 0.62).
     - ``residual=True``: per fold one marginal discriminator ``m(x)`` and one residual
       ``c(x, y)``, fitted together so that ``stopgrad(m(x)) + c(x, y)`` is the joint
-      discriminator; ``c`` is the log-ratio. It finds the random transitions of expert & random
-      (Hopper AUC 0.90, Walker2d 0.92) but ``c`` keeps part of the state ratio (correlation 0.83
-      on Walker2d noisy expert): it weights the learner towards the trusted *states*, and
-      Walker2d noisy expert scored 1317 ± 1076 against the division's 2810 ± 320. Dividing out a
+      discriminator; ``c`` is the log-ratio. Measured with 64-64 nets, 300 steps, weight decay
+      1e-2: it finds the random transitions of expert & random (Hopper AUC 0.90, Walker2d 0.92)
+      but ``c`` keeps part of the state ratio (correlation 0.83 on Walker2d noisy expert): it
+      weights the learner towards the trusted *states*, and Walker2d noisy expert scored
+      1317 ± 1076 against the default division's 2810 ± 320. Dividing out a
       fitted per-state normaliser ``E_U[exp c | x]`` removed part of that (0.49) but gave random
       transitions the weight of clean ones again, so it is not offered.
 
@@ -482,11 +483,14 @@ class ConditionalRatio(RatioEstimator):
         marginal_floor: ``residual=False`` only: divide by the state ratio only down to this value
             (0: everywhere).
         residual: see above.
-        **kwargs: passed to the :class:`CrossFitDiscriminator` s (folds, steps, batch_size, ...),
-            with these defaults: ``steps=300``, ``hidden_sizes=(64, 64)``, ``weight_decay=1e-2``
-            (chosen on the MuJoCo recipe's data by AUC, ESS and the memorisation gauge; the
-            previous 1 000 steps of 256-256 nets memorised the trusted set, gauge 4 000–20 000,
-            and took 75–155 s instead of about 5 s).
+        **kwargs: passed to the :class:`CrossFitDiscriminator` s (folds, steps, batch_size, ...;
+            their defaults: 1 000 steps of 256-256 nets, weight decay 1e-4). Smaller, faster ones
+            (``steps=300, hidden_sizes=(64, 64), weight_decay=1e-2``: about 5 s on the MuJoCo
+            data instead of 75–155 s, and a memorisation gauge of 3–14 instead of 4 000–20 000)
+            rank as well (AUC) but scored lower on Walker2d (noisy expert 1570 ± 1135 against
+            2810 ± 320; expert & random 1812 ± 1042 against 2835 ± 338) and Hopper expert &
+            random (722 against 1514): the nearly binary weights of the larger nets serve the
+            learner better than the smoother ones of the small nets.
     """
 
     name = "conditional"
@@ -500,7 +504,6 @@ class ConditionalRatio(RatioEstimator):
             raise ValueError(f"`marginal_floor` should be >= 0, got {marginal_floor}")
         self.marginal_power, self.max_log_ratio, self.marginal_floor = marginal_power, max_log_ratio, marginal_floor
         self.residual = residual
-        kwargs = {"steps": 300, "hidden_sizes": (64, 64), "weight_decay": 1e-2, **kwargs}
         self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
         self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
 
