@@ -65,8 +65,18 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         callbacks=[cb, draws, ModelCheckpoint(dirpath=out / "ckpt", save_last=True, every_n_epochs=1)],
     )
     trainer.fit(model, DataLoader(union, batch_size=32, sampler=sampler, collate_fn=batch_collate), ckpt_path=ckpt)
+    # The union-wide pass is sharded: record which union samples this rank computed itself.
+    computed: list[int] = []
+
+    def record(batch: dict) -> torch.Tensor:
+        computed.extend(batch["index"].tolist())
+        return batch["index"].float()
+
+    gathered = cb._over_union(record, 50)
     torch.save(
         {
+            "computed": computed,
+            "gathered": gathered,
             "weights": cb.weights,
             "seen": model.seen,
             "draws": draws.draws,

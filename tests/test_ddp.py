@@ -38,6 +38,12 @@ def test_ddp_weights_identical_shards_disjoint_and_resume_exact(tmp_path: Path, 
         assert shards == Counter(r0["draws"][epoch])
         assert len(r0["seen"][epoch]) == len(r1["seen"][epoch]) == 128
     assert r0["draws"][0] != r0["draws"][1]  # epochs differ: set_epoch reached the sampler
+    # The union-wide pass: each rank computed only its own contiguous half, and both ended with all of it.
+    n = len(r0["gathered"])
+    assert set(r0["computed"]).isdisjoint(r1["computed"])
+    assert sorted(r0["computed"] + r1["computed"]) == list(range(n))
+    assert len(r0["computed"]) == len(r1["computed"]) == n // 2
+    assert torch.equal(r0["gathered"], torch.arange(n).float()) and torch.equal(r1["gathered"], r0["gathered"])
 
     # Interrupted after 2 epochs, resumed to 3: the same weights, draws and parameters.
     part = tmp_path / "part"
