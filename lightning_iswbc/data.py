@@ -160,9 +160,9 @@ class UnionDataset(Dataset[Sample]):
         idx = torch.as_tensor(indices, dtype=torch.long)
         idx = torch.where(idx < 0, idx + len(self), idx)
         is_e = idx < self.num_expert
-        parts = [(is_e, fetch_batch(self.expert, idx[is_e])) if bool(is_e.any()) else None,
-                 (~is_e, fetch_batch(self.supplementary, idx[~is_e] - self.num_expert)) if bool((~is_e).any()) else None]
-        present = [p for p in parts if p is not None]
+        present = [(mask, fetch_batch(source, idx[mask] - offset))
+                   for mask, source, offset in ((is_e, self.expert, 0), (~is_e, self.supplementary, self.num_expert))
+                   if bool(mask.any())]  # fmt: skip
         out: dict[str, Any] = {}
         for k in present[0][1]:
             first = present[0][1][k]
@@ -247,7 +247,8 @@ def make_union(
             stacklevel=2,
         )
     flags = None if is_corrupted is None else torch.as_tensor(is_corrupted, dtype=torch.bool)
-    if isinstance(e, TensorDictDataset) and isinstance(s, TensorDictDataset) and _nbytes(e) + _nbytes(s) <= _CONCAT_BYTES:
+    if (isinstance(e, TensorDictDataset) and isinstance(s, TensorDictDataset)
+            and tensor_bytes(e) + tensor_bytes(s) <= _CONCAT_BYTES):  # fmt: skip
         return _TensorUnion(e, s, flags)
     # Large (e.g. memory-mapped) tensors are not copied into one: the union indexes both in place.
     return UnionDataset(e, s, flags)
@@ -256,7 +257,8 @@ def make_union(
 _CONCAT_BYTES = 1 << 30  # unions up to 1 GiB are stored concatenated (one index op per key)
 
 
-def _nbytes(ds: TensorDictDataset) -> int:
+def tensor_bytes(ds: TensorDictDataset) -> int:
+    """Bytes held by a tensor dataset's tensors."""
     return sum(t.numel() * t.element_size() for t in ds.tensors.values())
 
 

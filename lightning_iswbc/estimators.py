@@ -24,9 +24,9 @@ Estimators, by name (:func:`make_estimator`):
 
 - ``"crossfit"``: :class:`CrossFitDiscriminator`, the paper's discriminator on ``(x, y)``,
   cross-fitted;
-- ``"conditional"``: :class:`ConditionalRatio`, the joint ratio with the ``x``-only ratio
-  divided out (a cross-fitted marginal discriminator and a residual on top of it): what
-  imitation from one trajectory needs;
+- ``"conditional"``: :class:`ConditionalRatio`, the cross-fitted joint ratio divided by a
+  cross-fitted ``x``-only ratio (or, with ``residual=True``, a residual on top of a marginal
+  discriminator): what imitation from one trajectory needs;
 - ``"factorised"``: :class:`FactorisedClassifierRatio`, ``p_E(y|x) / p_U(y|x)`` from cross-fitted
   classifier heads, refined in rounds, for discrete targets (labels, discrete actions).
 
@@ -486,8 +486,7 @@ class ConditionalRatio(RatioEstimator):
         **kwargs: passed to the :class:`CrossFitDiscriminator` s (folds, steps, batch_size, ...;
             their defaults: 1 000 steps of 256-256 nets, weight decay 1e-4). Smaller, faster ones
             (``steps=300, hidden_sizes=(64, 64), weight_decay=1e-2``: about 5 s on the MuJoCo
-            data instead of 75–155 s, and a memorisation gauge of 3–14 instead of 4 000–20 000)
-            rank as well (AUC) but scored lower on Walker2d (noisy expert 1570 ± 1135 against
+            data instead of 75–155 s) rank as well (AUC) but scored lower on Walker2d (noisy expert 1570 ± 1135 against
             2810 ± 320; expert & random 1812 ± 1042 against 2835 ± 338) and Hopper expert &
             random (722 against 1514): the nearly binary weights of the larger nets serve the
             learner better than the smoother ones of the small nets.

@@ -31,7 +31,6 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from torch import nn
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import (
@@ -40,8 +39,8 @@ from lightning_iswbc import (
     TensorDictDataset,
     batch_collate,
     make_union,
-    weighted_mean,
 )
+from recipes.weights import NullLearner
 
 DIM, N_TRUSTED, CHUNK = 64, 1000, 1 << 20
 
@@ -85,18 +84,6 @@ def write_data(folder: Path, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndar
     return np.load(xp, mmap_mode="r+"), np.load(yp, mmap_mode="r+")
 
 
-class _NullLearner(L.LightningModule):
-    def __init__(self) -> None:
-        super().__init__()
-        self.p = nn.Parameter(torch.zeros(1))
-
-    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        return weighted_mean(self.p.expand(len(batch["index"])) ** 2, batch)
-
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.SGD(self.parameters(), lr=0.0)
-
-
 def measure(n: int, folder: Path) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
 
@@ -120,7 +107,7 @@ def measure(n: int, folder: Path) -> list[dict[str, Any]]:
                                hidden_sizes=(64, 64), batch_size=256, inference_batch_size=65536)  # fmt: skip
     trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
-    learner = _NullLearner()
+    learner = NullLearner()
     loader = DataLoader(union, batch_size=256, collate_fn=batch_collate)
     stage("fit + union-wide weights", lambda: trainer.fit(learner, loader))
     stage("union-wide weights alone (one pass)", lambda: cb._refresh_union_weights(learner))

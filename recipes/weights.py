@@ -41,7 +41,7 @@ COLUMNS = ("ess", "mean_w_trusted", "mean_w_clean", "mean_w_corrupted", "auc_cle
            "heldout_loss", "seconds")  # fmt: skip
 
 
-class _NullLearner(L.LightningModule):
+class NullLearner(L.LightningModule):
     """One parameter, one step: just enough of a module for the callback to fit its weights."""
 
     def __init__(self) -> None:
@@ -89,7 +89,7 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
     trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
     t0 = time.perf_counter()
-    trainer.fit(_NullLearner(), DataLoader(union, batch_size=32, collate_fn=batch_collate))
+    trainer.fit(NullLearner(), DataLoader(union, batch_size=32, collate_fn=batch_collate))
     seconds = time.perf_counter() - t0
     m = cb.weight_metrics()
     diag = getattr(cb.estimator, "diagnostics", {}) if estimator != "paper" else {}

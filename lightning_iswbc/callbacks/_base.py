@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader, Dataset
 from torchmetrics.functional.classification import binary_auroc
 from typing_extensions import override
 
-from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch
+from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch, tensor_bytes
 from lightning_iswbc.discriminator import TargetEmbedding, make_target_embedding
 from lightning_iswbc.functional.weights import effective_sample_size
 from lightning_iswbc.sampler import ImportanceWeightedSampler
@@ -54,9 +54,8 @@ def fingerprint(dataset: Dataset[Any], probes: int = 256) -> dict[str, Any]:
     tensor dataset up to 256 MB, else of ``probes`` evenly spaced samples, key by key."""
     n = len(dataset)  # type: ignore[arg-type]
     h = hashlib.sha1(str(n).encode())
-    tensors = getattr(dataset, "tensors", None)
-    if isinstance(tensors, Mapping) and sum(t.numel() * t.element_size() for t in tensors.values()) <= 2**28:
-        items = sorted(tensors.items())
+    if isinstance(dataset, TensorDictDataset) and tensor_bytes(dataset) <= 2**28:
+        items = sorted(dataset.tensors.items())
     else:
         idx = torch.linspace(0, max(n - 1, 0), steps=min(n, probes)).round().long().unique()
         items = sorted(fetch_batch(dataset, idx).items()) if n else []
@@ -68,6 +67,20 @@ def fingerprint(dataset: Dataset[Any], probes: int = 256) -> dict[str, Any]:
         else:
             h.update(repr(v).encode())
     return {"n": n, "hash": h.hexdigest()}
+
+
+def _samplers_of(dl: DataLoader[Any]) -> list[Any]:
+    """A loader's sampler and batch sampler's sampler, with the samplers they wrap (Lightning's
+    DistributedSamplerWrapper and similar keep theirs in ``sampler``, ``_sampler`` or ``dataset``)."""
+    chain: list[Any] = [dl.sampler, getattr(dl.batch_sampler, "sampler", None)]
+    seen: list[Any] = []
+    while chain and len(seen) <= 16:
+        s = chain.pop()
+        if s is None or any(s is t for t in seen):
+            continue
+        seen.append(s)
+        chain += [getattr(s, "sampler", None), getattr(s, "_sampler", None), getattr(s, "dataset", None)]
+    return seen
 
 
 def _flatten(obj: Any) -> list[Any]:
@@ -229,18 +242,7 @@ class WeightingCallback(Callback):
         loaders = [dl for dl in _flatten(trainer.train_dataloader) if isinstance(dl, DataLoader)]
         if not loaders:
             return  # not a DataLoader (a custom iterable): nothing to inspect
-        found = []
-        for dl in loaders:
-            chain = [dl.sampler, getattr(dl.batch_sampler, "sampler", None)]
-            seen: list[Any] = []
-            while chain:  # unwrap Lightning's DistributedSamplerWrapper and similar wrappers
-                s = chain.pop()
-                if s is None or any(s is t for t in seen) or len(seen) > 16:
-                    continue
-                seen.append(s)
-                chain += [getattr(s, "sampler", None), getattr(s, "_sampler", None), getattr(s, "dataset", None)]
-            found.append(any(s is self.sampler for s in seen))
-        if not any(found):
+        if not any(any(s is self.sampler for s in _samplers_of(dl)) for dl in loaders):
             kind = type(loaders[0].sampler).__name__
             raise ValueError(
                 f"{type(self).__name__} was given `sampler=` but the training DataLoader draws with {kind}, not with "
@@ -316,8 +318,7 @@ class WeightingCallback(Callback):
             )
         if spec != "identity" and num_classes is None:
             num_classes = self._infer_num_classes()
-        y = torch.as_tensor(self.expert[0][self.target_key])
-        dim = max(1, y.numel()) if spec == "identity" else embedding_dim
+        dim = max(1, y0.numel()) if spec == "identity" else embedding_dim
         return make_target_embedding(spec, dim=dim, num_classes=num_classes, seed=self.seed)
 
     def _infer_num_classes(self) -> int:

@@ -276,7 +276,7 @@ class DiscriminatorCallback(WeightingCallback):
         # rather than finding out at the end of the epoch.
         self._zero_batches = self._zero_batches + 1 if not bool((w > 0).any()) else 0
         if self._zero_batches % 100 == 1:
-            self._postprocess(self._over_union(lambda b: self._logits(pl_module, b), self.inference_batch_size))
+            self._postprocess(self._union_logits(pl_module))  # raises when every weight is zero
         return w
 
     def _joint_logits(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:
@@ -319,9 +319,11 @@ class DiscriminatorCallback(WeightingCallback):
             require_nonzero=require_nonzero,
         )
 
+    def _union_logits(self, pl_module: pl.LightningModule) -> Tensor:
+        return self._over_union(lambda b: self._logits(pl_module, b), self.inference_batch_size)
+
     def _refresh_union_weights(self, pl_module: pl.LightningModule) -> None:
-        logits = self._over_union(lambda b: self._logits(pl_module, b), self.inference_batch_size)
-        self._set_union_weights(self._postprocess(logits))
+        self._set_union_weights(self._postprocess(self._union_logits(pl_module)))
 
     # ----------------------------------------------------------------- discriminator
     def _logits(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:

@@ -29,21 +29,23 @@ class ReadsWeightByHand(TinyClassifier):
         return (loss * batch["weight"]).mean()
 
 
-def test_sampler_given_but_the_loader_shuffles() -> None:
+def with_sampler():  # type: ignore[no-untyped-def]
+    """A union, a sampler over it and a callback given that sampler."""
     expert, supp, _ = label_noise_problem()
     union = make_union(expert, supp)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=64)
-    cb = callback(union, expert, sampler=sampler)
+    return union, sampler, callback(union, expert, sampler=sampler)
+
+
+def test_sampler_given_but_the_loader_shuffles() -> None:
+    union, _, cb = with_sampler()
     loader = DataLoader(union, batch_size=16, shuffle=True, collate_fn=batch_collate)
     with pytest.raises(ValueError, match="draws with RandomSampler, not with that ImportanceWeightedSampler"):
         quiet_trainer(max_steps=2, callbacks=[cb]).fit(TinyClassifier(), loader)
 
 
 def test_sampler_given_and_used_trains() -> None:
-    expert, supp, _ = label_noise_problem()
-    union = make_union(expert, supp)
-    sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=64)
-    cb = callback(union, expert, sampler=sampler)
+    union, sampler, cb = with_sampler()
     loader = DataLoader(union, batch_size=16, sampler=sampler, collate_fn=batch_collate)
     quiet_trainer(max_steps=3, callbacks=[cb]).fit(TinyClassifier(), loader)
     assert cb.weights is not None
