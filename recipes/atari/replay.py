@@ -3,7 +3,8 @@
 On disk (Agarwal et al., 2020; Dopamine's ``OutOfGraphReplayBuffer``), one directory per
 game/run holds, per checkpoint ``N``, gzipped ``np.save`` files:
 
-- ``$store$_observation_ckpt.N.gz``: ``uint8 [n, 84, 84]`` single frames;
+- ``$store$_observation_ckpt.N.gz``: ``uint8 [n, 84, 84]`` single frames (ALE), or
+  ``uint8 [n, C, H, W]`` frames of ``C`` channels (MinAtar: ``[n, C, 10, 10]``, 0/1);
 - ``$store$_action_ckpt.N.gz``: ``int32 [n]``, the action taken at frame ``i``;
 - ``$store$_reward_ckpt.N.gz``: ``float32 [n]``;
 - ``$store$_terminal_ckpt.N.gz``: ``uint8 [n]``, 1 when the episode ended after step ``i``;
@@ -14,6 +15,11 @@ sampling time from frames ``i-3 .. i``, with the frames of an earlier episode (o
 before the start of the slice, or of another buffer) replaced by zeros, as Dopamine does.
 So memory stays at the raw frame bytes plus a few bytes per transition
 (:data:`BYTES_PER_TRANSITION`), not four stacked frames.
+
+The frame shape is read from the stored arrays and the stack depth is an argument of
+the datasets (``stack``, :data:`STACK` by default): a state is ``uint8 [stack * C, H, W]``
+(``C = 1`` for single frames), so ALE data give ``[4, 84, 84]`` and MinAtar data, read
+with ``stack=1``, give its ``[C, 10, 10]`` state (``recipes/atari/minatar.py``).
 """
 
 from __future__ import annotations
@@ -44,9 +50,18 @@ def _path(directory: str, name: str, ckpt: int) -> str:
 
 
 def write_checkpoint(
-    directory: str, ckpt: int, observation: np.ndarray, action: np.ndarray, reward: np.ndarray, terminal: np.ndarray
+    directory: str,
+    ckpt: int,
+    observation: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    frame_shape: tuple[int, ...] = FRAME_SHAPE,
 ) -> None:
     """Write one checkpoint in the DQN Replay Dataset layout (what the loader reads).
+
+    ``frame_shape`` is the shape of one stored frame: ``(84, 84)`` (ALE single frames) or
+    ``(C, H, W)`` (frames of ``C`` channels, e.g. MinAtar's ``(C, 10, 10)``).
 
     Files are written under a temporary name and renamed, so a crash never leaves a
     checkpoint that looks complete.
@@ -56,8 +71,11 @@ def write_checkpoint(
     for k, v in arrays.items():
         if len(v) != n:
             raise ValueError(f"`{k}` has {len(v)} entries but `observation` has {n}")
-    if observation.shape[1:] != FRAME_SHAPE:
-        raise ValueError(f"frames should be {FRAME_SHAPE} single frames, got {observation.shape[1:]}")
+    if len(frame_shape) not in (2, 3):
+        raise ValueError(f"`frame_shape` should be (H, W) or (C, H, W), got {frame_shape}")
+    if observation.shape[1:] != tuple(frame_shape):
+        kind = "single frames" if len(frame_shape) == 2 else "frames"
+        raise ValueError(f"frames should be {tuple(frame_shape)} {kind}, got {observation.shape[1:]}")
     os.makedirs(directory, exist_ok=True)
     out = {f"$store$_{k}": np.ascontiguousarray(v, dtype=_KEYS[k]) for k, v in arrays.items()}
     out["add_count"] = np.array(n, dtype=np.int64)
@@ -100,10 +118,10 @@ def read_checkpoint(directory: str, ckpt: int, first: int | None = None) -> dict
     n = len(out["observation"])
     if n == 0:
         raise ValueError(f"checkpoint {ckpt} in {directory!r} holds no frames")
-    if out["observation"].ndim != 3 or out["observation"].dtype != np.uint8:
+    if out["observation"].ndim not in (3, 4) or out["observation"].dtype != np.uint8:
         raise ValueError(
-            f"observations should be uint8 [n, 84, 84] single frames, got {out['observation'].dtype} "
-            f"{out['observation'].shape} in checkpoint {ckpt}"
+            f"observations should be uint8 [n, 84, 84] single frames or [n, C, H, W] frames, got "
+            f"{out['observation'].dtype} {out['observation'].shape} in checkpoint {ckpt}"
         )
     for k in ("action", "reward", "terminal"):
         if len(out[k]) != n:
@@ -116,20 +134,28 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
     """Transitions of one or more replay slices; samples ``{"obs": uint8 [4, 84, 84], "action"}``.
 
     Slices are concatenated; a stack never reaches across a terminal or into another
-    slice: those frames are zeros.
+    slice: those frames are zeros. ``obs`` is ``[stack * C, H, W]`` in general: frames of
+    ``C`` channels (``[n, C, H, W]`` arrays) are stacked channel-wise, oldest first.
 
     Args:
         slices: dicts with ``observation``, ``action`` and ``terminal`` arrays
-            (from :func:`read_checkpoint`).
+            (from :func:`read_checkpoint`), all with the same frame shape.
+        stack: frames per state: :data:`STACK` (4) for ALE single frames, 1 for MinAtar.
         with_next: samples also carry ``next_obs`` (the stack after the step; the same
             stack where the episode or the slice ends), ``done`` (1.0 at a terminal or a
             slice end) and ``is_init`` (the first step of an episode or a slice), which
             DemoDICE needs. Built at sampling time too: nothing more is stored.
     """
 
-    def __init__(self, slices: Sequence[dict[str, np.ndarray]], with_next: bool = False) -> None:
+    def __init__(self, slices: Sequence[dict[str, np.ndarray]], with_next: bool = False, stack: int = STACK) -> None:
         if not slices:
             raise ValueError("ReplayDataset needs at least one replay slice")
+        if stack < 1:
+            raise ValueError(f"`stack` should be >= 1, got {stack}")
+        shapes = {s["observation"].shape[1:] for s in slices}
+        if len(shapes) != 1:
+            raise ValueError(f"every slice should hold frames of one shape, got {sorted(shapes)}")
+        self.stack = stack
         # One zero frame appended: the padding of every stack, so a batch is one gather.
         zero = np.zeros((1, *slices[0]["observation"].shape[1:]), np.uint8)
         self.frames = torch.from_numpy(np.concatenate([s["observation"] for s in slices] + [zero]))
@@ -153,29 +179,35 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
         return sum(t.numel() * t.element_size() for t in (self.frames, self.actions, self.terminals, self._cut))
 
     def stack_indices(self, idx: Tensor) -> tuple[Tensor, Tensor]:
-        """Frame indices ``[n, 4]`` (oldest first), the zero frame where a stack has no real one."""
-        offsets = torch.arange(STACK - 1, -1, -1)
+        """Frame indices ``[n, stack]`` (oldest first), the zero frame where a stack has no real one."""
+        stack = self.stack
+        offsets = torch.arange(stack - 1, -1, -1)
         src = idx[:, None] - offsets[None, :]
         valid = torch.ones_like(src, dtype=torch.bool)
         # Walk back from the newest frame: frame i-k is valid if i-k+1 was and i-k is not
         # the end of an episode (or of a slice) nor before the start.
-        for k in range(1, STACK):
+        for k in range(1, stack):
             j = idx - k
             ok = (j >= 0) & ~self._cut[j.clamp(min=0)]
-            valid[:, STACK - 1 - k] = valid[:, STACK - k] & ok
+            valid[:, stack - 1 - k] = valid[:, stack - k] & ok
         return torch.where(valid, src, len(self)), valid
 
     def __getitems__(self, indices: Sequence[int] | Tensor) -> dict[str, Tensor]:
         idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
         src, _ = self.stack_indices(idx)
-        out = {"obs": self.frames[src], "action": self.actions[idx].long()}
+        out = {"obs": self._states(src), "action": self.actions[idx].long()}
         if self.with_next:
             end = self._cut[idx]
             nxt, _ = self.stack_indices(torch.where(end, idx, idx + 1))
-            out["next_obs"] = self.frames[nxt]
+            out["next_obs"] = self._states(nxt)
             out["done"] = end.float()
             out["is_init"] = (idx == 0) | self._cut[(idx - 1).clamp(min=0)]
         return out
+
+    def _states(self, src: Tensor) -> Tensor:
+        """Frames ``[n, stack, (C,) H, W]`` as states ``[n, stack * C, H, W]``."""
+        x = self.frames[src]
+        return x.flatten(1, 2) if x.ndim == 5 else x
 
     def initial_indices(self) -> Tensor:
         """Indices of the first step of every episode (and slice)."""
@@ -228,8 +260,9 @@ class ReplayUnion(UnionDataset):
         supplementary: Sequence[dict[str, np.ndarray]],
         is_corrupted: Tensor | None = None,
         with_next: bool = False,
+        stack: int = STACK,
     ) -> None:
-        self.all = ReplayDataset([expert, *supplementary], with_next=with_next)
+        self.all = ReplayDataset([expert, *supplementary], with_next=with_next, stack=stack)
         n_e = len(expert["action"])
         self.expert_data = ReplayView(self.all, 0, n_e)
         self.supplementary_data = ReplayView(self.all, n_e, len(self.all))
@@ -310,6 +343,7 @@ def load_setting(
     num_actions: int | None = None,
     seed: int = 0,
     with_next: bool = False,
+    stack: int = STACK,
 ) -> ReplayData:
     """Expert = checkpoint ``expert_ckpt``, supplementary = ``supplementary_ckpts``,
     the first ``first`` transitions of each.
@@ -317,7 +351,7 @@ def load_setting(
     ``setting="noisy_expert"`` replaces the actions of checkpoint ``noisy_ckpt`` by
     uniform random actions (seeded), and flags those samples as corrupted (diagnostics
     only; the learners never see the flags). ``with_next`` adds ``next_obs``, ``done`` and
-    ``is_init`` to every sample (DemoDICE).
+    ``is_init`` to every sample (DemoDICE). ``stack``: frames per state (1 for MinAtar).
 
     Raises:
         ValueError: on an unknown setting or a noisy checkpoint that is not supplementary.
@@ -338,6 +372,10 @@ def load_setting(
             s["action"] = rng.integers(num_actions, size=len(s["action"])).astype(np.int32)
         flags.append(np.full(len(s["action"]), noisy))
     union = ReplayUnion(
-        expert, supp, torch.from_numpy(np.concatenate(flags)) if setting == "noisy_expert" else None, with_next=with_next
+        expert,
+        supp,
+        torch.from_numpy(np.concatenate(flags)) if setting == "noisy_expert" else None,
+        with_next=with_next,
+        stack=stack,
     )
     return ReplayData(union=union, expert=union.expert_data, num_actions=num_actions)
