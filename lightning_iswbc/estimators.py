@@ -742,14 +742,38 @@ def _check_common(folds: int, steps: int, batch_size: int) -> None:
 ESTIMATORS = ("paper", "crossfit", "conditional", "factorised")
 
 
+def _option(text: str) -> int | float | bool | tuple[int, ...]:
+    """An option's value: ``true``/``false``, ``64x64`` (hidden sizes), an int or a float."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        if "x" in text:
+            return tuple(int(t) for t in text.split("x"))
+        return int(text) if text.lstrip("-").isdigit() else float(text)
+    except ValueError:
+        raise ValueError(f"cannot read the estimator option value {text!r}: use a number, true/false or 64x64") from None
+
+
 def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     """An estimator by name: ``"crossfit"``, ``"conditional"`` or ``"factorised"`` (``"paper"``
     is the callback's own in-sample discriminator and has no object).
 
+    The name may carry options, ``@``-separated, as a command line writes them:
+    ``"conditional@marginal_power=0.5@hidden_sizes=64x64"``.
+
     Example:
         >>> make_estimator("conditional", folds=3).name
         'conditional'
+        >>> make_estimator("conditional@marginal_power=0.5@folds=3").marginal_power
+        0.5
     """
+    name, *opts = name.split("@")
+    for o in opts:
+        key, eq, value = o.partition("=")
+        if not eq or not key:
+            raise ValueError(f"estimator options are written key=value, got {o!r} in {name!r}")
+        v = _option(value)
+        kwargs[key] = (v,) if key == "hidden_sizes" and isinstance(v, int) else v  # one hidden layer
     if name == "crossfit":
         return CrossFitDiscriminator(**kwargs)
     if name == "conditional":

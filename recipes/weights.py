@@ -83,9 +83,7 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
                                    pretrain_steps=paper_steps, seed=seed,
                                    gradient_penalty=None if discrete else "interpolates")  # fmt: skip
     else:
-        name, *opts = estimator.split("@")
-        kwargs = {k: _number(v) for k, _, v in (o.partition("=") for o in opts)}
-        cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=make_estimator(name, **kwargs), seed=seed)
+        cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=make_estimator(estimator), seed=seed)
     trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
     t0 = time.perf_counter()
@@ -100,15 +98,6 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
             "mean_w_corrupted": m.get("weights/mean_corrupted", float("nan")),
             "auc_clean_vs_corrupted": m.get("weights/auc_clean_vs_corrupted", float("nan")),
             "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
-
-
-def _number(text: str) -> int | float | bool | tuple[int, ...]:
-    """An option's value: ``true``/``false``, ``64x64`` (hidden sizes), an int or a float."""
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    if "x" in text:
-        return tuple(int(t) for t in text.split("x"))
-    return int(text) if text.lstrip("-").isdigit() else float(text)
 
 
 def table(rows: list[dict[str, Any]]) -> str:

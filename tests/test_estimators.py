@@ -19,6 +19,7 @@ from lightning_iswbc.estimators import (
     EnsembleMLP,
     FactorisedClassifierRatio,
     FoldSplit,
+    make_estimator,
 )
 
 
@@ -236,6 +237,17 @@ def test_estimator_options_are_checked() -> None:
     assert DiscriminatorCallback(expert, union).estimator.name == "conditional"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
+    # A name with options, as a command line writes it.
+    spec = "conditional@marginal_power=0.5@hidden_sizes=8x8@residual=true"
+    est = DiscriminatorCallback(expert, union, estimator=spec).estimator
+    assert isinstance(est, ConditionalRatio) and est.marginal_power == 0.5 and est.residual
+    assert est.joint.hidden_sizes == (8, 8)
+    with pytest.raises(ValueError, match="written key=value"):
+        make_estimator("conditional@marginal_power")
+    with pytest.raises(ValueError, match="cannot read the estimator option value 'half'"):
+        make_estimator("conditional@marginal_power=half")
+    with pytest.raises(ValueError, match="`marginal_power` should be in"):
+        make_estimator("conditional@marginal_power=-1")
 
 
 def test_factorised_on_continuous_targets_says_what_to_use() -> None:

@@ -262,6 +262,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--expert-dir", default=Config.expert_dir)
     p.add_argument("--replay-source", default="", help="full_replay's data (default: the SAC expert's replay file)")
     p.add_argument("--max-replay", type=int, default=Config.max_replay, help="full_replay keeps this many transitions")
+    p.add_argument("--estimator", default="", help="iswbc_xfit's estimator with options, e.g. "
+                   "conditional@marginal_power=0.5 (default: the callback's own)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each (1: in this process)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -271,6 +273,13 @@ def main(argv: list[str] | None = None) -> None:
     for st in args.settings.split(","):
         if st not in SETTINGS:
             p.error(f"unknown setting {st!r}; choose from {', '.join(SETTINGS)}")
+    if args.estimator:
+        from lightning_iswbc.estimators import make_estimator
+
+        try:
+            make_estimator(args.estimator)
+        except (TypeError, ValueError) as err:
+            p.error(f"--estimator {args.estimator!r}: {err}")
     (args.out / "runs").mkdir(parents=True, exist_ok=True)
     # Datasets live with the results unless the user points Minari elsewhere.
     os.environ.setdefault("MINARI_DATASETS_PATH", str((args.out / "minari").absolute()))
@@ -285,6 +294,7 @@ def main(argv: list[str] | None = None) -> None:
         expert_dir=args.expert_dir,
         replay_source=args.replay_source,
         max_replay=args.max_replay,
+        estimator=args.estimator,
     )
     todo = []
     for env in args.envs.split(","):

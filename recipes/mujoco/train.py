@@ -39,6 +39,7 @@ from lightning_iswbc import (
     batch_collate,
     make_union,
 )
+from lightning_iswbc.estimators import make_estimator
 from recipes.mujoco.data import OfflineData, ensure_minari, load_hdf5, load_minari, make_setting
 from recipes.mujoco.experts import EXPERT_DIR, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
@@ -75,6 +76,9 @@ class Config:
         max_replay: ``full_replay`` keeps the first this many transitions.
         expert_dir: folder of the expert ``.npz`` files (normalised score anchors).
         threads: torch threads of this process.
+        estimator: ``iswbc_xfit`` only: the ratio estimator with its options, as
+            ``make_estimator`` reads them (``conditional@marginal_power=0.5``); empty for the
+            callback's default.
     """
 
     env: str = "Hopper-v5"
@@ -96,6 +100,7 @@ class Config:
     max_replay: int = 1_000_000
     expert_dir: str = str(EXPERT_DIR)
     threads: int = 1
+    estimator: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -161,7 +166,8 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
                 )
             )
         elif cfg.method == "iswbc_xfit":
-            callbacks.append(DiscriminatorCallback(data.expert, train_set, seed=cfg.seed, **cfg.extra))
+            chosen = {"estimator": make_estimator(cfg.estimator)} if cfg.estimator else {}
+            callbacks.append(DiscriminatorCallback(data.expert, train_set, seed=cfg.seed, **chosen, **cfg.extra))
         elif cfg.method == "demodice":
             # Cost network BCE + interpolate GP 0.1, ν with γ = 0.99 and α = 0 (published).
             callbacks.append(DemoDICECallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))

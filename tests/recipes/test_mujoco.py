@@ -282,6 +282,17 @@ def test_each_method_trains(trajs, method):
     assert n_train == expected.get(method, len(d.expert["obs"]) + len(d.supplementary["obs"]))
 
 
+def test_default_estimator_takes_options_from_the_config(trajs):
+    d = make_setting("noisy_expert", *trajs, subsample=2)
+    cfg = Config(method="iswbc_xfit", steps=2, batch_size=32, eval_every=2,
+                 estimator="conditional@marginal_power=0.5@steps=3@folds=2@hidden_sizes=8@batch_size=8")  # fmt: skip
+    _, _, callbacks = build(cfg, d)
+    est = callbacks[0].estimator
+    assert est.marginal_power == 0.5 and est.joint.steps == 3 and est.joint.hidden_sizes == (8,)
+    _, _, (default,) = build(Config(method="iswbc_xfit"), d)
+    assert default.estimator.marginal_power == 0.0
+
+
 def test_benchmark_command_tiny_and_resumable(tmp_path):
     pytest.importorskip("minari")
     pytest.importorskip("matplotlib")
