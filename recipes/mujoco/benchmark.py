@@ -316,7 +316,7 @@ def main(argv: list[str] | None = None) -> None:
                                 "use another --out for these arguments")  # fmt: skip
     print(f"{len(todo)} runs to do ({args.jobs} at a time)", flush=True)
     if todo:
-        from recipes.mujoco.data import ensure_minari
+        from recipes.mujoco.experts import ensure_minari
 
         for env in args.envs.split(","):  # once, before the workers race for it
             ensure_minari(env, expert_dir=args.expert_dir)

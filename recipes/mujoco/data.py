@@ -26,8 +26,6 @@ linear ARS expert is so easy to clone that BC on a whole trajectory nearly match
 
 from __future__ import annotations
 
-import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,57 +119,6 @@ def minari_ids(env_id: str, namespace: str = "iswbc") -> tuple[str, str]:
     """Our dataset IDs for ``env_id``: ``(expert source, random source)``."""
     name = env_id.split("-")[0].lower()
     return f"{namespace}/{name}/expert-v0", f"{namespace}/{name}/random-v0"
-
-
-def ensure_minari(
-    env_id: str, n_expert: int = 16, n_random: int = 10, seed: int = 0, expert_dir: str | Path | None = None
-) -> tuple[str, str]:
-    """Generate (once) the expert-source and random-source datasets of ``env_id``.
-
-    Uses a file lock so that parallel benchmark processes create each dataset once.
-    """
-    import fcntl
-
-    import minari
-
-    from recipes.mujoco.experts import EXPERT_DIR, MLPExpert, load_expert
-
-    root = Path(os.environ.setdefault("MINARI_DATASETS_PATH", str(Path("runs/minari").absolute())))
-    root.mkdir(parents=True, exist_ok=True)
-    eid, rid = minari_ids(env_id)
-    with open(root / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        local = set(minari.list_local_datasets())
-        expert = load_expert(env_id, expert_dir or EXPERT_DIR)
-        if eid in local:
-            # A retrained expert makes the stored rollouts stale: regenerate them (the random
-            # source does not depend on the expert).
-            stored = minari.load_dataset(eid).storage.metadata.get("ref_max_score")
-            if stored is None or not np.isclose(float(stored), expert.mean_return):
-                warnings.warn(
-                    f"{eid} was written by another expert (its ref_max_score {stored} != the expert's "
-                    f"{expert.mean_return:.1f}); regenerating it",
-                    stacklevel=2,
-                )
-                minari.delete_dataset(eid)
-                local.discard(eid)
-        if eid not in local:
-            to_minari(
-                eid,
-                collect(env_id, expert.act, n_expert, seed=seed),
-                env_id,
-                algorithm_name="SAC (MLP, mean action)" if isinstance(expert, MLPExpert) else "ARS (linear)",
-                ref_min_score=expert.random_return,
-                ref_max_score=expert.mean_return,
-            )
-        if rid not in local:
-            to_minari(
-                rid,
-                collect(env_id, random_policy(env_id, seed), n_random, seed=seed + 500),
-                env_id,
-                algorithm_name="uniform random",
-            )
-    return eid, rid
 
 
 # ----------------------------------------------------------------------------- HDF5

@@ -19,11 +19,14 @@ from __future__ import annotations
 import argparse
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+
+from recipes.mujoco.data import collect, minari_ids, random_policy, split_episodes, to_hdf5, to_minari
 
 EXPERT_DIR = Path(__file__).parent / "experts"
 
@@ -251,7 +254,6 @@ def sb3_replay_trajectories(buffer, max_transitions: int | None = None) -> list[
         ValueError: on a buffer that has wrapped around (its order is lost) or holds
             several environments.
     """
-    from recipes.mujoco.data import split_episodes
 
     if buffer.full:
         raise ValueError("the replay buffer has wrapped around, its first transitions are lost; "
@@ -275,7 +277,6 @@ def sb3_replay_trajectories(buffer, max_transitions: int | None = None) -> list[
 
 def write_replay(buffer, path: Path) -> None:
     """Write :func:`sb3_replay_trajectories` as a D4RL-style HDF5 file (atomically)."""
-    from recipes.mujoco.data import to_hdf5
 
     tmp = path.with_suffix(".tmp.hdf5")
     to_hdf5(tmp, sb3_replay_trajectories(buffer))
@@ -300,6 +301,56 @@ def export(model, venv) -> LinearExpert:
         clip_obs=float(venv.clip_obs),
         epsilon=float(venv.epsilon),
     )
+
+
+# ----------------------------------------------------------------------------- datasets
+def ensure_minari(
+    env_id: str, n_expert: int = 16, n_random: int = 10, seed: int = 0, expert_dir: str | Path | None = None
+) -> tuple[str, str]:
+    """Generate (once) the expert-source and random-source datasets of ``env_id``.
+
+    Uses a file lock so that parallel benchmark processes create each dataset once.
+    """
+    import fcntl
+
+    import minari
+
+    root = Path(os.environ.setdefault("MINARI_DATASETS_PATH", str(Path("runs/minari").absolute())))
+    root.mkdir(parents=True, exist_ok=True)
+    eid, rid = minari_ids(env_id)
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        local = set(minari.list_local_datasets())
+        expert = load_expert(env_id, expert_dir or EXPERT_DIR)
+        if eid in local:
+            # A retrained expert makes the stored rollouts stale: regenerate them (the random
+            # source does not depend on the expert).
+            stored = minari.load_dataset(eid).storage.metadata.get("ref_max_score")
+            if stored is None or not np.isclose(float(stored), expert.mean_return):
+                warnings.warn(
+                    f"{eid} was written by another expert (its ref_max_score {stored} != the expert's "
+                    f"{expert.mean_return:.1f}); regenerating it",
+                    stacklevel=2,
+                )
+                minari.delete_dataset(eid)
+                local.discard(eid)
+        if eid not in local:
+            to_minari(
+                eid,
+                collect(env_id, expert.act, n_expert, seed=seed),
+                env_id,
+                algorithm_name="SAC (MLP, mean action)" if isinstance(expert, MLPExpert) else "ARS (linear)",
+                ref_min_score=expert.random_return,
+                ref_max_score=expert.mean_return,
+            )
+        if rid not in local:
+            to_minari(
+                rid,
+                collect(env_id, random_policy(env_id, seed), n_random, seed=seed + 500),
+                env_id,
+                algorithm_name="uniform random",
+            )
+    return eid, rid
 
 
 def main() -> None:

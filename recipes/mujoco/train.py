@@ -40,8 +40,8 @@ from lightning_iswbc import (
     make_union,
 )
 from lightning_iswbc.estimators import make_estimator
-from recipes.mujoco.data import OfflineData, ensure_minari, load_hdf5, load_minari, make_setting
-from recipes.mujoco.experts import EXPERT_DIR, load_expert
+from recipes.mujoco.data import OfflineData, load_hdf5, load_minari, make_setting
+from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_xfit", "oracle", "demodice", "dwbc")

@@ -118,7 +118,8 @@ def test_ensure_minari_regenerates_after_the_expert_changes(tmp_path, monkeypatc
     pytest.importorskip("minari")
     import minari
 
-    from recipes.mujoco.data import ensure_minari, minari_ids
+    from recipes.mujoco.data import minari_ids
+    from recipes.mujoco.experts import ensure_minari
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     experts = tmp_path / "experts"
