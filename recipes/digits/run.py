@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader
 
 from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union, weighted_mean
 from lightning_iswbc.estimators import FactorisedClassifierRatio
+from recipes.common.progress import GridProgress, quiet_lightning
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
 
@@ -77,6 +78,9 @@ class Config:
     refresh_every: int = 10
     out: str = "runs/digits"
     progress: bool = True
+    """One progress bar over the grid's runs."""
+    verbose: bool = False
+    """Lightning's own output for every run (its progress bar, banners and tips)."""
 
 
 # ---------------------------------------------------------------------------- data
@@ -176,7 +180,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
     model = Classifier(cfg.hidden, cfg.lr)
     trainer = L.Trainer(
         max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=False,
-        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=cfg.progress, callbacks=callbacks,
+        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=cfg.verbose, callbacks=callbacks,
     )
     start = time.time()
     loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
@@ -233,13 +237,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(cfg, name))
     p.add_argument("--delta", type=float, default=cfg.delta, help="ISW-BC: drop weights below this (the paper's δ)")
     p.add_argument("--out", default=cfg.out, help="folder for results.csv and results.md")
-    p.add_argument("--no-progress", action="store_true", help="hide Lightning's progress bars")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar over the runs")
+    p.add_argument("--verbose", action="store_true", help="show Lightning's own output (a progress bar per run)")
     a = p.parse_args(argv)
     cfg = Config(settings=a.settings.split(","), methods=a.methods.split(","), seeds=[int(s) for s in a.seeds.split(",")],
                  n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps,
                  estimator_steps=a.estimator_steps,
                  refine_steps=a.refine_steps, rounds=a.rounds, delta=a.delta, out=a.out,
-                 progress=not a.no_progress)
+                 progress=not a.no_progress, verbose=a.verbose)
     for m in cfg.methods:
         if m not in METHODS:
             p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
@@ -251,7 +256,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         except ValueError:
             p.error(f"a setting should look like symmetric:0.4, got {s!r}")
     torch.set_num_threads(1)  # MLP-sized work: one thread is fastest on a small machine
-    rows = [run_one(m, k, r, seed, cfg) for k, r in settings for seed in cfg.seeds for m in cfg.methods]
+    grid = [(m, k, r, seed) for k, r in settings for seed in cfg.seeds for m in cfg.methods]
+    rows = []
+    with quiet_lightning(cfg.verbose), GridProgress([f"{k}:{r} {m} seed {s}" for m, k, r, s in grid],
+                                                    enabled=cfg.progress) as bar:  # fmt: skip
+        for m, k, r, seed in grid:
+            with bar.run(f"{k}:{r} {m} seed {seed}"):
+                rows.append(run_one(m, k, r, seed, cfg))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "results.csv", "w", newline="") as f:

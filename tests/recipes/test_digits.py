@@ -38,7 +38,7 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "recipes.digits", "--settings", "pairflip:0.6", "--seeds", "0", "--steps", "60",
            "--disc-steps", "60",
-           "--estimator-steps", "60", "--refine-steps", "60", "--rounds", "1", "--no-progress", "--out", str(tmp_path)]
+           "--estimator-steps", "60", "--refine-steps", "60", "--rounds", "1", "--out", str(tmp_path)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(tmp_path / "results.csv") as f:
@@ -49,6 +49,11 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
         assert float(row["mean_w_clean"]) > float(row["mean_w_corrupted"])
     assert "| pairflip:0.6 | iswbc |" in (tmp_path / "results.md").read_text()
     assert "| pairflip:0.6 | iswbc |" in proc.stdout
+    # One quiet progress view: a bar over the 5 runs, none of Lightning's per-run output.
+    assert "runs: 5/5" in proc.stderr and "run 5/5: pairflip:0.6 oracle seed 0" in proc.stderr
+    for noise in ("GPU available", "Tip", "Trainer.fit", "fitting the", "LeafSpec", "it/s"):
+        assert noise not in proc.stdout + proc.stderr, noise
+    assert len(proc.stdout) + len(proc.stderr) < 20_000
 
 
 def test_job_rejects_unknown_method() -> None:
