@@ -33,7 +33,7 @@ from sklearn.datasets import load_digits
 from torch import nn
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, batch_collate, make_union, weighted_mean
+from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, UnionDataset, batch_collate, make_union, weighted_mean
 from lightning_iswbc.estimators import FactorisedClassifierRatio
 from recipes.common.progress import GridProgress, quiet_lightning
 
@@ -194,7 +194,58 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
         m = disc.weight_metrics()
         row |= {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"], "mean_w_clean": m["weights/mean_clean"],
                 "mean_w_corrupted": m["weights/mean_corrupted"], "auc_clean_vs_corrupted": m["weights/auc_clean_vs_corrupted"]}
+        if method == "iswbc" and disc.weights is not None:  # what `suspects` draws; not a CSV column
+            union = train
+            assert isinstance(union, UnionDataset)
+            x = torch.cat([expert["obs"], supp["obs"]])
+            with torch.no_grad():
+                pred = model.net(x).argmax(1)
+            row["_suspects"] = {"image": x.reshape(-1, 8, 8), "label": torch.cat([expert["action"], supp["action"]]),
+                                "prediction": pred, "weight": disc.weights.detach().cpu(),
+                                "trusted": union.is_expert, "corrupted": union.is_corrupted}  # fmt: skip
     return row
+
+
+def write_suspects(info: dict[str, torch.Tensor], out: Path, tag: str, count: int = 32) -> tuple[Path, Path]:
+    """``weights_<tag>.csv`` (every training sample's weight, given label, the classifier's
+    prediction, trusted and corrupted flags) and ``suspects_<tag>.png``: the ``count``
+    lowest-weight supplementary images with their given label and the prediction, framed red
+    where the label really was corrupted (known here because we made the noise)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    csv_path, png_path = out / f"weights_{tag}.csv", out / f"suspects_{tag}.png"
+    w, label, pred = info["weight"], info["label"], info["prediction"]
+    trusted, corrupted = info["trusted"], info["corrupted"]
+    with open(csv_path, "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["index", "weight", "given_label", "prediction", "trusted", "corrupted"])
+        for i in range(len(w)):
+            wr.writerow([i, f"{float(w[i]):.6g}", int(label[i]), int(pred[i]), int(trusted[i]), int(corrupted[i])])
+    supp = (~trusted).nonzero().squeeze(1)
+    order = supp[torch.argsort(w[supp], stable=True)][:count]
+    cols = 8
+    rows = -(-len(order) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.3, rows * 1.8), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, i in zip(axes.flat, order.tolist()):
+        ax.imshow(info["image"][i].numpy(), cmap="gray_r", vmin=0, vmax=1)
+        ax.set_title(f"label {int(label[i])} · pred {int(pred[i])}\nw {float(w[i]):.2g}", fontsize=7)
+        ax.axis("on")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_color("tab:red" if bool(corrupted[i]) else "tab:green")
+            spine.set_linewidth(2)
+    hit = int(corrupted[order].sum())
+    fig.suptitle(f"{tag}: the {len(order)} lowest-weight training images ({hit} truly mislabelled, framed red)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return csv_path, png_path
 
 
 # ---------------------------------------------------------------------------- table
@@ -265,6 +316,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
                 rows.append(run_one(m, k, r, seed, cfg))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    pictures = []
+    for r in rows:
+        info = r.pop("_suspects", None)
+        if info is not None and r["seed"] == cfg.seeds[0]:
+            pictures += write_suspects(info, out, str(r["setting"]).replace(":", "_"))
     with open(out / "results.csv", "w", newline="") as f:
         keys = list(dict.fromkeys(k for r in rows for k in r))
         w = csv.DictWriter(f, fieldnames=keys)
@@ -273,5 +329,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     table = summarize(rows, cfg)
     (out / "results.md").write_text(table + "\n")
     (out / "config.txt").write_text(repr(asdict(cfg)) + "\n")
-    print("\n" + table + f"\n\nwritten: {out / 'results.csv'}, {out / 'results.md'}")
+    written = ", ".join(str(f) for f in [out / "results.csv", out / "results.md", *pictures])
+    print("\n" + table + f"\n\nwritten: {written}")
     return rows

@@ -54,6 +54,12 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
     for noise in ("GPU available", "Tip", "Trainer.fit", "fitting the", "LeafSpec", "it/s"):
         assert noise not in proc.stdout + proc.stderr, noise
     assert len(proc.stdout) + len(proc.stderr) < 20_000
+    # The suspects: every training sample's weight, and a picture of the lowest-weight ones.
+    with open(tmp_path / "weights_pairflip_0.6.csv") as f:
+        weights = list(csv.DictReader(f))
+    assert len(weights) == 1797 - round(0.3 * 1797) and sum(int(r["trusted"]) for r in weights) == 100
+    assert all(float(r["weight"]) >= 0 for r in weights)
+    assert (tmp_path / "suspects_pairflip_0.6.png").stat().st_size > 10_000
 
 
 def test_job_rejects_unknown_method() -> None:
