@@ -260,6 +260,32 @@ def play(policy, game: str, episodes: int, seed: int, max_steps: int, sticky: fl
     return scores, capped
 
 
+def num_actions(game: str) -> int:
+    """Size of the game's minimal action set (the DQN's actions, and the data's, index it)."""
+    return len(make_env(normalise_game(game), 0).minimal_action_set())
+
+
+@torch.no_grad()
+def evaluate(policy: nn.Module, game: str, *, episodes: int = 20, max_steps: int = 10_000, seed: int = 0,
+             sticky: float = Config.sticky_action_prob) -> list[float]:  # fmt: skip
+    """Scores of ``policy`` acting greedily (argmax of its logits over the minimal action set).
+
+    ``policy(obs)`` takes ``uint8 [n, C, 10, 10]`` and returns logits ``[n, actions]``; the
+    episodes are played as the DQN's greedy scores in ``scores.json`` are (:func:`play`:
+    sticky actions 0.1, difficulty ramping, each episode cut at ``max_steps``).
+    """
+    device = next(policy.parameters()).device
+    was_training = policy.training
+    policy.eval()
+
+    def act(obs: np.ndarray) -> int:
+        return int(policy(torch.from_numpy(obs).to(device)[None]).argmax(1))
+
+    scores, _ = play(act, normalise_game(game), episodes, seed, max_steps, sticky)
+    policy.train(was_training)
+    return scores
+
+
 def _write_json(path: str, obj: dict) -> None:
     with open(path + ".tmp", "w") as f:
         json.dump(obj, f, indent=1)

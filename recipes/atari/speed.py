@@ -4,6 +4,10 @@ The ratio ``pipeline / synthetic`` says whether the loader (building 4-frame sta
 single frames) limits training: near 1, the network is the bottleneck.
 
     python -m recipes.atari.speed --batch-size 256 --steps 20 --out runs/atari_speed.json
+
+``--compile`` also times the policy (and the shared-backbone discriminator, which reads the
+same encoder) with its CNN torso compiled by ``torch.compile`` (``--compile-mode
+reduce-overhead`` uses CUDA graphs on a GPU). ``recipes/atari/gpu_check.sh`` runs the grid.
 """
 
 from __future__ import annotations
@@ -49,11 +53,27 @@ def _fake_data(per_buffer: int, num_actions: int, seed: int = 0) -> ReplayData:
     return ReplayData(union=union, expert=union.expert_data, num_actions=num_actions)
 
 
-def measure(method: str, synthetic: bool, data: ReplayData, batch_size: int, steps: int, accelerator: str) -> float:
-    """Policy steps per second of ``method`` (bc, nbcu, iswbc), over ``steps`` timed steps."""
-    cfg = Config(method=method, batch_size=batch_size, steps=steps + 3)
+def measure(
+    method: str,
+    synthetic: bool,
+    data: ReplayData,
+    batch_size: int,
+    steps: int,
+    accelerator: str,
+    compile_mode: str | None = None,
+    warmup: int = 3,
+) -> float:
+    """Policy steps per second of ``method`` (bc, nbcu, iswbc), over ``steps`` timed steps.
+
+    ``compile_mode``: ``None`` (eager) or a ``torch.compile`` mode (``default``,
+    ``reduce-overhead``, ``max-autotune``) for the policy's CNN torso, compiled in place;
+    the ``warmup`` steps before the clock starts absorb the compilation.
+    """
+    cfg = Config(method=method, batch_size=batch_size, steps=steps + warmup)
     policy = AtariPolicy(data.num_actions, l2=1e-4 if method == "iswbc" else 0.0)
-    clock = _Clock(warmup=3)
+    if compile_mode is not None:
+        policy.encoder.compile(mode=compile_mode)
+    clock = _Clock(warmup=warmup)
     cb = weighting_callback(cfg, data)
     trainer = L.Trainer(max_steps=cfg.steps, accelerator=accelerator, devices=1, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
@@ -83,6 +103,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--per-buffer", type=int, default=2000, help="transitions per replay buffer (5 buffers)")
     p.add_argument("--methods", default="nbcu,iswbc")
     p.add_argument("--accelerator", default="auto")
+    p.add_argument("--compile", action="store_true", help="also time the policy with a torch.compile'd CNN torso")
+    p.add_argument("--compile-mode", default="default", help="torch.compile mode (reduce-overhead: CUDA graphs)")
     p.add_argument("--out", default="runs/atari_speed.json")
     args = p.parse_args(argv)
     torch.manual_seed(0)
@@ -99,6 +121,11 @@ def main(argv: list[str] | None = None) -> None:
         real = measure(m, False, data, args.batch_size, args.steps, args.accelerator)
         synth = measure(m, True, data, args.batch_size, args.steps, args.accelerator)
         result[m] = {"pipeline_steps_per_s": real, "synthetic_steps_per_s": synth, "ratio": real / synth}
+        if args.compile:
+            creal = measure(m, False, data, args.batch_size, args.steps, args.accelerator, args.compile_mode)
+            csynth = measure(m, True, data, args.batch_size, args.steps, args.accelerator, args.compile_mode)
+            result[m].update({"compile_mode": args.compile_mode, "compiled_pipeline_steps_per_s": creal,
+                              "compiled_synthetic_steps_per_s": csynth})  # fmt: skip
         print(m, result[m], flush=True)
     print(json.dumps(result, indent=1))
     with open(args.out, "w") as f:

@@ -1,4 +1,4 @@
-"""One Atari run: data → Nature-DQN CNN policy → BC / NBCU / ISW-BC (/ DemoDICE / DWBC) → scores.
+"""One Atari run: data → CNN policy → BC / NBCU / ISW-BC (/ DemoDICE / DWBC / oracle) → scores.
 
 Reads top to bottom: the config, the network, the LightningModule, the method table,
 ``run``. Every method is the same module reducing its per-sample cross-entropy with
@@ -11,7 +11,18 @@ Reads top to bottom: the config, the network, the LightningModule, the method ta
   frozen random projection of its one-hot code, joint schedule, clipped weights;
 - ``iswbc_cnn``: the same with a separate CNN discriminator (the paper's Figure 12 ablation);
 - ``demodice`` / ``dwbc``: the package's ``DemoDICECallback`` / ``DWBCCallback`` on the
-  policy's features (shared backbone), the action as the same random projection.
+  policy's features (shared backbone), the action as the same random projection;
+- ``oracle`` (noisy expert only): NBCU on the clean buffers, the corrupted checkpoint left out.
+
+Two suites share all of it (``Config.suite``):
+
+- ``ale``: ``ALE/<Game>-v5`` frames, stacks of 4 ``uint8 [4, 84, 84]`` (/255 on the device),
+  the Nature-DQN CNN (512-d features), greedy evaluation in :mod:`recipes.atari.envs`;
+- ``minatar``: MinAtar replay made by :mod:`recipes.atari.minatar`, states ``uint8 [C, 10, 10]``
+  of 0/1 read with ``stack=1``, **MinAtar's own network** (conv 16 3x3 stride 1, ReLU, FC 128,
+  ReLU: 128-d features; the DQN's torso, not a scaled-down Nature CNN), actions indices into
+  the game's minimal action set, greedy evaluation in MinAtar (sticky actions 0.1, as the DQN
+  was scored), expert = the last checkpoint, supplementary = the earlier ones.
 """
 
 from __future__ import annotations
@@ -35,9 +46,10 @@ from lightning_iswbc import (
     weighted_mean,
 )
 from recipes.atari.envs import MAX_EPISODE_STEPS, evaluate
-from recipes.atari.replay import ReplayData, SplitBatchSampler, load_setting
+from recipes.atari.replay import STACK, ReplayData, SplitBatchSampler, load_setting
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_cnn", "demodice", "dwbc")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_cnn", "demodice", "dwbc", "oracle")
+SUITES = ("ale", "minatar")
 
 
 @dataclass
@@ -45,13 +57,15 @@ class Config:
     """One run's settings (defaults: the paper's, Appendix H.1.2 and the published code)."""
 
     game: str = "MsPacman"
-    """Atari game (``ALE/<game>-v5``)."""
+    """Atari game (``ALE/<game>-v5``), or a MinAtar game (``breakout``, ...) with ``suite="minatar"``."""
+    suite: str = "ale"
+    """``ale`` (84x84 frames, stacks of 4, Nature CNN) or ``minatar`` (10x10xC states, stack 1, MinAtar's CNN)."""
     data_dir: str = "runs/atari_data/MsPacman"
     """Directory with the replay checkpoints of ``game``."""
     setting: str = "full_replay"
     """``full_replay`` or ``noisy_expert`` (checkpoint ``noisy_ckpt``'s actions made uniform random)."""
     method: str = "iswbc"
-    """One of :data:`METHODS`."""
+    """One of :data:`METHODS` (``oracle``: noisy expert only)."""
     seed: int = 0
     first: int | None = 100_000
     """Transitions kept from the start of each checkpoint (the paper: 100k = 400k frames)."""
@@ -102,17 +116,52 @@ class NatureCNN(nn.Module):
         return self.net(obs.float() / 255.0)
 
 
-class AtariPolicy(L.LightningModule):
-    """Softmax policy on the Nature CNN, trained by (weighted) cross-entropy.
+class MinAtarCNN(nn.Module):
+    """MinAtar's DQN torso (Young & Tian, 2019): ``uint8 [n, C, 10, 10]`` of 0/1 → 128 ReLU features.
 
-    Provides ``features(obs)`` (shared-backbone discriminator) and ``log_prob(batch)`` (DWBC).
+    One conv layer of 16 3x3 filters, stride 1, ReLU, a fully connected layer of 128 ReLU
+    units: :class:`recipes.atari.minatar.QNetwork` without its Q head. The 0/1 frames are
+    used as they are (no /255).
     """
 
-    def __init__(self, num_actions: int, lr: float = 2.5e-4, l2: float = 0.0) -> None:
+    out_dim = 128
+
+    def __init__(self, in_channels: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(in_channels, 16, 3, stride=1), nn.ReLU(), nn.Flatten(), nn.Linear(16 * 8 * 8, 128), nn.ReLU(),
+        )  # fmt: skip
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.net(obs.float())
+
+
+def make_encoder(suite: str = "ale", in_channels: int = 4) -> nn.Module:
+    """The policy's torso for ``suite``: the Nature CNN (ALE) or MinAtar's CNN."""
+    if suite == "ale":
+        return NatureCNN(in_channels)
+    if suite == "minatar":
+        return MinAtarCNN(in_channels)
+    raise ValueError(f"`suite` should be one of {SUITES}, got {suite!r}")
+
+
+def feature_dim(suite: str) -> int:
+    return 512 if suite == "ale" else MinAtarCNN.out_dim
+
+
+class AtariPolicy(L.LightningModule):
+    """Softmax policy on the suite's CNN, trained by (weighted) cross-entropy.
+
+    Provides ``features(obs)`` (shared-backbone discriminator) and ``log_prob(batch)`` (DWBC).
+    ``suite="ale"`` (default): the Nature CNN on ``[n, 4, 84, 84]``; ``suite="minatar"``:
+    MinAtar's CNN on ``[n, in_channels, 10, 10]``.
+    """
+
+    def __init__(self, num_actions: int, lr: float = 2.5e-4, l2: float = 0.0, suite: str = "ale", in_channels: int = 4) -> None:
         super().__init__()
         self.save_hyperparameters()
-        self.encoder = NatureCNN()
-        self.head = nn.Linear(512, num_actions)
+        self.encoder = make_encoder(suite, in_channels)
+        self.head = nn.Linear(feature_dim(suite), num_actions)
         self.lr, self.l2 = lr, l2
 
     def features(self, obs: Tensor) -> Tensor:
@@ -152,7 +201,8 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
         )  # fmt: skip
     if cfg.method == "iswbc_cnn":
         torch.manual_seed(cfg.seed + 1)
-        disc = Discriminator(512, RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden, encoder=NatureCNN())
+        disc = Discriminator(feature_dim(cfg.suite), RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden,
+                             encoder=make_encoder(cfg.suite, in_channels(data)))  # fmt: skip
         return DiscriminatorCallback(
             data.expert, data.union, **common, discriminator=disc, schedule="joint", estimator="paper",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
@@ -174,8 +224,14 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
     return None
 
 
+def in_channels(data: ReplayData) -> int:
+    """Channels of one state: ``stack * C`` (4 for ALE, MinAtar's ``C`` with ``stack=1``)."""
+    frames = data.union.all.frames
+    return data.union.all.stack * (frames.shape[1] if frames.ndim == 4 else 1)
+
+
 def train_loader(cfg: Config, data: ReplayData) -> DataLoader:
-    """BC draws expert transitions; the others draw union batches split evenly across buffers."""
+    """BC draws expert transitions; the others (oracle included) draw union batches split evenly across buffers."""
     if cfg.method == "bc":
         ds, ranges = data.expert, [(0, len(data.expert))]
     else:
@@ -187,22 +243,59 @@ def train_loader(cfg: Config, data: ReplayData) -> DataLoader:
     )  # fmt: skip
 
 
+def load_data(cfg: Config) -> ReplayData:
+    """``cfg``'s setting; for ``oracle``, the noisy setting's clean buffers only (its noisy checkpoint dropped)."""
+    supp = tuple(cfg.supplementary_ckpts)
+    setting = cfg.setting
+    if cfg.method == "oracle":
+        if cfg.setting != "noisy_expert":
+            raise ValueError("`method='oracle'` is NBCU on the clean buffers of the noisy expert setting; "
+                             f"with setting={cfg.setting!r} every buffer is clean and it is `nbcu`")  # fmt: skip
+        if cfg.noisy_ckpt not in supp:
+            raise ValueError(f"`noisy_ckpt` {cfg.noisy_ckpt} should be one of the supplementary checkpoints {list(supp)}")
+        supp, setting = tuple(c for c in supp if c != cfg.noisy_ckpt), "full_replay"
+        if not supp:
+            raise ValueError("the oracle needs a clean supplementary checkpoint beside the noisy one")
+    return load_setting(
+        cfg.data_dir, setting, expert_ckpt=cfg.expert_ckpt, supplementary_ckpts=supp, first=cfg.first,
+        noisy_ckpt=cfg.noisy_ckpt, seed=cfg.seed, with_next=cfg.method == "demodice",
+        stack=1 if cfg.suite == "minatar" else STACK,
+    )  # fmt: skip
+
+
+def game_actions(cfg: Config) -> int:
+    """Size of the game's minimal action set (what the data's actions index)."""
+    if cfg.suite == "minatar":
+        from recipes.atari.minatar import num_actions
+    else:
+        from recipes.atari.envs import num_actions
+    return num_actions(cfg.game)
+
+
+def evaluate_policy(policy: nn.Module, cfg: Config) -> list[float]:
+    """Greedy episodes of ``policy`` in the suite's environment, seeded by ``cfg.seed``."""
+    if cfg.suite == "minatar":
+        from recipes.atari.minatar import evaluate as evaluate_minatar
+
+        return evaluate_minatar(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps,
+                                seed=10_000 + cfg.seed)  # fmt: skip
+    return evaluate(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed)
+
+
 def run(cfg: Config) -> dict:
     """Train one policy and evaluate it; returns the row of ``results.csv``."""
     if cfg.method not in METHODS:
         raise ValueError(f"`method` should be one of {METHODS}, got {cfg.method!r}")
+    if cfg.suite not in SUITES:
+        raise ValueError(f"`suite` should be one of {SUITES}, got {cfg.suite!r}")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    data = load_setting(
-        cfg.data_dir, cfg.setting, expert_ckpt=cfg.expert_ckpt, supplementary_ckpts=cfg.supplementary_ckpts,
-        first=cfg.first, noisy_ckpt=cfg.noisy_ckpt, seed=cfg.seed, with_next=cfg.method == "demodice",
-    )  # fmt: skip
-    from recipes.atari.envs import num_actions
-
-    n_act = num_actions(cfg.game)
+    data = load_data(cfg)
+    n_act = game_actions(cfg)
     if data.num_actions > n_act:
         raise ValueError(f"the data holds action {data.num_actions - 1} but {cfg.game} has {n_act} actions")
     data.num_actions = n_act
-    policy = AtariPolicy(n_act, lr=cfg.lr, l2=cfg.iswbc_l2 if cfg.method.startswith("iswbc") else 0.0)
+    policy = AtariPolicy(n_act, lr=cfg.lr, l2=cfg.iswbc_l2 if cfg.method.startswith("iswbc") else 0.0, suite=cfg.suite,
+                         in_channels=in_channels(data))  # fmt: skip
     cb = weighting_callback(cfg, data)
     trainer = L.Trainer(
         max_steps=cfg.steps, accelerator=cfg.accelerator, devices=1, logger=False, enable_checkpointing=False,
@@ -211,13 +304,17 @@ def run(cfg: Config) -> dict:
     t0 = time.perf_counter()
     trainer.fit(policy, train_loader(cfg, data))
     train_s = time.perf_counter() - t0
-    scores = evaluate(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed)
+    scores = evaluate_policy(policy, cfg)
     row = {
         "game": cfg.game, "setting": cfg.setting, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
         "batch_size": cfg.batch_size, "first": "" if cfg.first is None else cfg.first,
         "eval_max_steps": cfg.eval_max_steps, "score": float(np.mean(scores)), "episodes": len(scores),
         "train_s": round(train_s, 2), "steps_per_s": round(cfg.steps / train_s, 3),
     }  # fmt: skip
+    if cfg.suite != "ale":  # ALE rows keep their columns
+        row.update({"suite": cfg.suite, "expert_ckpt": cfg.expert_ckpt,
+                    "supplementary_ckpts": " ".join(map(str, cfg.supplementary_ckpts)), "noisy_ckpt": cfg.noisy_ckpt,
+                    "union_size": len(data.union)})  # fmt: skip
     if cb is not None and hasattr(cb, "weight_metrics"):
         row.update({k: round(v, 4) for k, v in cb.weight_metrics().items()})
     return row

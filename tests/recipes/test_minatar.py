@@ -113,3 +113,72 @@ def test_resume_continues_from_the_saved_step(tmp_path, capsys):
 
 def _flags() -> list[str]:
     return [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_benchmark_on_a_tiny_dqn_run_trains_and_scores_every_method(tmp_path, capsys):
+    pytest.importorskip("minatar")
+    import csv
+
+    from recipes.atari import benchmark, minatar
+
+    data = tmp_path / "data"
+    minatar.train(_cfg(frames=240, checkpoints=3), str(data / "breakout"))  # checkpoints 0, 1, 2 of 80 steps
+    out = tmp_path / "out"
+    args = ["--suite", "minatar", "--games", "breakout", "--data-dir", str(data), "--out", str(out), "--seeds", "0",
+            "--steps", "2", "--batch-size", "9", "--eval-episodes", "1", "--eval-max-steps", "30",
+            "--methods", "bc,nbcu,iswbc,demodice,dwbc,oracle"]  # fmt: skip
+    benchmark.main(args)
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    # Expert = the last checkpoint, supplementary = the earlier ones, noisy = the one before the expert;
+    # the oracle (noisy expert only) drops the noisy checkpoint.
+    got = [(r["setting"], r["method"]) for r in rows]
+    assert got == [("full_replay", m) for m in ("bc", "nbcu", "iswbc", "demodice", "dwbc")] + [
+        ("noisy_expert", m) for m in ("bc", "nbcu", "iswbc", "demodice", "dwbc", "oracle")
+    ]
+    for r in rows:
+        assert (r["suite"], r["expert_ckpt"], r["supplementary_ckpts"], r["noisy_ckpt"]) == ("minatar", "2", "0 1", "1")
+        assert r["episodes"] == "1" and float(r["score"]) >= 0
+        assert r["union_size"] == ("160" if r["method"] == "oracle" else "240")
+    iswbc_noisy = next(r for r in rows if (r["setting"], r["method"]) == ("noisy_expert", "iswbc"))
+    assert float(iswbc_noisy["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in iswbc_noisy
+    table = (out / "results.md").read_text()
+    scores = json.loads((data / "breakout" / "scores.json").read_text())
+    for setting, method in got:
+        assert f"| {setting} | {method} |" in table
+    assert f"| | Random | {scores['random']['mean']:.2f} |" in table
+    assert f"| | Expert | {scores['ckpt2']['mean']:.2f} |" in table
+    # Beside the table: every source checkpoint's greedy score and the random policy's.
+    assert f"| random policy | 0% | – | {scores['random']['mean']:.2f} (2) | – |" in table
+    assert f"| ckpt 1 | supplementary (noisy: actions made random) | 160 | {scores['ckpt1']['mean']:.2f} (2) |" in table
+    assert f"| ckpt 2 | expert | 240 | {scores['ckpt2']['mean']:.2f} (2) |" in table
+    assert (out / "breakout_noisy_expert.png").exists()
+    # Resumes: a second call trains nothing; other checkpoints are refused.
+    mtime = os.path.getmtime(out / "results.csv")
+    benchmark.main(args)
+    assert os.path.getmtime(out / "results.csv") == mtime
+    with pytest.raises(SystemExit, match="checkpoints"):
+        benchmark.main([*args, "--noisy-ckpt", "0"])
+
+
+def test_minatar_policy_is_minatars_network():
+    from recipes.atari.train import AtariPolicy, MinAtarCNN
+
+    torch.manual_seed(0)
+    pol = AtariPolicy(num_actions=3, suite="minatar", in_channels=4)
+    assert isinstance(pol.encoder, MinAtarCNN)
+    obs = torch.randint(0, 2, (5, 4, 10, 10), dtype=torch.uint8)
+    assert pol.features(obs).shape == (5, 128) and pol(obs).shape == (5, 3)
+    convs = [m for m in pol.encoder.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.out_channels, c.kernel_size, c.stride) for c in convs] == [(16, (3, 3), (1, 1))]
+
+
+def test_oracle_is_refused_where_every_buffer_is_clean(tmp_path):
+    from recipes.atari.train import Config, run
+
+    with pytest.raises(ValueError, match="oracle"):
+        run(Config(suite="minatar", data_dir=str(tmp_path), method="oracle", setting="full_replay"))
+    with pytest.raises(ValueError, match="clean supplementary"):
+        run(Config(suite="minatar", data_dir=str(tmp_path), method="oracle", setting="noisy_expert", expert_ckpt=1,
+                   supplementary_ckpts=(0,), noisy_ckpt=0))  # fmt: skip
