@@ -287,6 +287,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     for name in ("n_trusted", "steps", "batch_size", "disc_steps", "estimator_steps", "refine_steps", "rounds"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(cfg, name))
     p.add_argument("--delta", type=float, default=cfg.delta, help="ISW-BC: drop weights below this (the paper's δ)")
+    p.add_argument("--clip-max", type=float, default=cfg.clip_max, help="cap on the importance weights")
     p.add_argument("--out", default=cfg.out, help="folder for results.csv and results.md")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar over the runs")
     p.add_argument("--verbose", action="store_true", help="show Lightning's own output (a progress bar per run)")
@@ -294,7 +295,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     cfg = Config(settings=a.settings.split(","), methods=a.methods.split(","), seeds=[int(s) for s in a.seeds.split(",")],
                  n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps,
                  estimator_steps=a.estimator_steps,
-                 refine_steps=a.refine_steps, rounds=a.rounds, delta=a.delta, out=a.out,
+                 refine_steps=a.refine_steps, rounds=a.rounds, delta=a.delta, clip_max=a.clip_max, out=a.out,
                  progress=not a.no_progress, verbose=a.verbose)
     for m in cfg.methods:
         if m not in METHODS:
