@@ -26,6 +26,7 @@ linear ARS expert is so easy to clone that BC on a whole trajectory nearly match
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,9 +100,24 @@ def load_minari(dataset_id: str) -> list[Trajectory]:
     """Trajectories of a local Minari dataset (ours, or a downloaded public one)."""
     import minari
 
-    ds = minari.load_dataset(dataset_id)
+    root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+    try:
+        ds = minari.load_dataset(dataset_id)
+        episodes = list(ds.iterate_episodes())
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"the Minari dataset {dataset_id!r} is not in MINARI_DATASETS_PATH ({root}): download it with "
+            f"`minari download {dataset_id}` where there is network, or point MINARI_DATASETS_PATH at the folder holding it"
+        ) from None
+    except Exception as err:  # a truncated or foreign file inside the dataset folder
+        raise ValueError(
+            f"cannot read the Minari dataset {dataset_id!r} in {root} ({type(err).__name__}: {err}); "
+            "delete its folder and write or download it again"
+        ) from err
+    if not episodes:
+        raise ValueError(f"the Minari dataset {dataset_id!r} has no episodes")
     out = []
-    for ep in ds.iterate_episodes():
+    for ep in episodes:
         o = np.asarray(ep.observations, dtype=np.float32)
         out.append(
             {

@@ -100,3 +100,21 @@ def test_image_folder_empty_and_missing(tmp_path: Path) -> None:
         image_folder(tmp_path / "root")
     with pytest.raises(FileNotFoundError, match=r"class folders \['dog'\] not found"):
         image_folder(tmp_path / "root", classes=["cat", "dog"])
+
+
+def test_minari_missing_and_truncated_datasets_say_what_to_do(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("minari")
+    from recipes.mujoco.data import load_minari, to_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="minari download iswbc/none/expert-v0"):
+        load_minari("iswbc/none/expert-v0")
+    t = trajectory(6)
+    traj = {"obs": t["obs"], "next_obs": t["next_obs"], "action": t["action"], "reward": t["reward"],
+            "terminal": t["terminal"]}  # fmt: skip
+    to_minari("iswbc/tiny/expert-v0", [traj], "InvertedPendulum-v5")
+    assert len(load_minari("iswbc/tiny/expert-v0")[0]["obs"]) == 6
+    (data,) = (tmp_path / "iswbc" / "tiny" / "expert-v0" / "data").glob("*.hdf5")
+    data.write_bytes(data.read_bytes()[:200])  # truncated
+    with pytest.raises(ValueError, match="cannot read the Minari dataset 'iswbc/tiny/expert-v0'.*write or download it again"):
+        load_minari("iswbc/tiny/expert-v0")
