@@ -31,6 +31,7 @@ NOISE = (
     r".*isinstance\(treespec, LeafSpec\).*",
     r".*GPU available but not used.*",
     r".*The number of training batches .* is smaller than the logging interval.*",
+    r".*`(eval_env|algorithm_name|description)` is set to None.*",  # Minari, on datasets written here
 )
 
 

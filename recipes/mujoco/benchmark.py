@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from recipes.common.progress import GridProgress, quiet_lightning
 from recipes.mujoco.data import SETTINGS
 from recipes.mujoco.train import METHODS, Config
 
@@ -104,11 +105,12 @@ def run_path(out: Path, cfg: Config) -> Path:
     return out / "runs" / f"{cfg.env}_{cfg.setting}_{cfg.method}_s{cfg.seed}.json"
 
 
-def _worker(cfg_dict: dict[str, Any], path: str) -> str:
+def _worker(cfg_dict: dict[str, Any], path: str, verbose: bool = False) -> str:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from recipes.mujoco.train import run
 
-    res = run(Config(**cfg_dict))
+    with quiet_lightning(verbose):
+        res = run(Config(**cfg_dict))
     res["config"] = cfg_dict  # what a resumed grid checks its finished runs against
     tmp = Path(path + ".tmp")
     tmp.write_text(json.dumps(res))
@@ -264,6 +266,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-replay", type=int, default=Config.max_replay, help="full_replay keeps this many transitions")
     p.add_argument("--estimator", default="", help="iswbc_xfit's estimator with options, e.g. "
                    "conditional@marginal_power=0.5 (default: the callback's own)")
+    p.add_argument("--verbose", action="store_true", help="Lightning's own output for every run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar over the runs (one line per finished run)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each (1: in this process)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -318,24 +322,32 @@ def main(argv: list[str] | None = None) -> None:
     if todo:
         from recipes.mujoco.experts import ensure_minari
 
-        for env in args.envs.split(","):  # once, before the workers race for it
-            ensure_minari(env, expert_dir=args.expert_dir)
+        with quiet_lightning(args.verbose):
+            for env in args.envs.split(","):  # once, before the workers race for it
+                ensure_minari(env, expert_dir=args.expert_dir)
         failed = 0
 
-        def show(c: Config, ok: bool, msg: str) -> None:
-            nonlocal failed
-            failed += not ok
-            print(msg if ok else f"{c.env} {c.setting} {c.method} s{c.seed}: FAILED {msg}", flush=True)
+        def cell(c: Config) -> str:
+            return f"{c.env} {c.setting} {c.method} s{c.seed}"
 
-        if args.jobs == 1:  # sequential: no worker processes to start (each costs an import of torch)
-            for c in todo:
-                show(c, *_call(_worker, asdict(c), str(run_path(args.out, c))))
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
-                jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)))) for c in todo]
-                for c, j in zip(todo, jobs):
-                    show(c, *_call(j.get))
+        with GridProgress([cell(c) for c in todo], enabled=not args.no_progress) as bar:
+
+            def show(c: Config, ok: bool, msg: str) -> None:
+                nonlocal failed
+                failed += not ok
+                bar.write(msg if ok else f"{cell(c)}: FAILED {msg}")
+
+            if args.jobs == 1:  # sequential: no worker processes to start (each costs an import of torch)
+                for c in todo:
+                    with bar.run(cell(c)):
+                        show(c, *_call(_worker, asdict(c), str(run_path(args.out, c)), args.verbose))
+            else:
+                ctx = mp.get_context("spawn")
+                with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
+                    jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)), args.verbose)) for c in todo]
+                    for c, j in zip(todo, jobs):
+                        with bar.run(cell(c)):  # runs finish in about this order
+                            show(c, *_call(j.get))
     print(report(args.out))
     if todo and failed:
         sys.exit(1)

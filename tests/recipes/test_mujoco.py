@@ -335,6 +335,9 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
         assert (tmp_path / "out" / f).stat().st_size > 0
     md = (tmp_path / "out" / "results.md").read_text()
     assert "| Hopper-v5 (ours) | Hopper-v5 (paper) |" in md and "| noisy_expert | 200 | iswbc |" in md
+    for noise in ("GPU available", "Tip", "LeafSpec", "eval_env"):  # one quiet view: a bar and a line per run
+        assert noise not in res.stdout + res.stderr, noise
+    assert "runs: 2/2" in res.stderr and "Hopper-v5 noisy_expert iswbc s0: return" in res.stdout + res.stderr
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert again.returncode == 0 and "0 runs to do" in again.stdout
     other = [a if a != "200" else "300" for a in cmd]  # other --steps into the same --out: refused
