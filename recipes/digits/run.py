@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader
 
 from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, UnionDataset, batch_collate, make_union, weighted_mean
 from lightning_iswbc.estimators import FactorisedClassifierRatio
+from recipes.common.loggers import KINDS, describe, finish, make_logger
 from recipes.common.progress import GridProgress, quiet_lightning
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
@@ -81,6 +82,8 @@ class Config:
     """One progress bar over the grid's runs."""
     verbose: bool = False
     """Lightning's own output for every run (its progress bar, banners and tips)."""
+    logger: str = "csv"
+    """Where every run's metrics go: ``csv``, ``tensorboard``, ``wandb`` (offline) or ``none``; under ``out/logs``."""
 
 
 # ---------------------------------------------------------------------------- data
@@ -178,8 +181,9 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     L.seed_everything(seed, verbose=False)
     model = Classifier(cfg.hidden, cfg.lr)
+    logger = make_logger(cfg.logger, Path(cfg.out) / "logs", name="digits", version=f"{kind}_{rate}-{method}-s{seed}")
     trainer = L.Trainer(
-        max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=False,
+        max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=logger, log_every_n_steps=50,
         enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=cfg.verbose, callbacks=callbacks,
     )
     start = time.time()
@@ -190,6 +194,8 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
     assert isinstance(test, dict)
     row: dict[str, object] = {"setting": f"{kind}:{rate}", "method": method, "seed": seed,
                               "accuracy": model.accuracy(test), "wall_s": round(time.time() - start, 2)}
+    finish(logger, {"test/accuracy": float(row["accuracy"])}, step=trainer.global_step,  # type: ignore[arg-type]
+           weights=disc.weights if disc is not None else None)  # fmt: skip
     if disc is not None:
         m = disc.weight_metrics()
         row |= {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"], "mean_w_clean": m["weights/mean_clean"],
@@ -291,12 +297,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     p.add_argument("--out", default=cfg.out, help="folder for results.csv and results.md")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar over the runs")
     p.add_argument("--verbose", action="store_true", help="show Lightning's own output (a progress bar per run)")
+    p.add_argument("--logger", default=cfg.logger, choices=KINDS, help="where each run's metrics go (under OUT/logs)")
     a = p.parse_args(argv)
     cfg = Config(settings=a.settings.split(","), methods=a.methods.split(","), seeds=[int(s) for s in a.seeds.split(",")],
                  n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps,
                  estimator_steps=a.estimator_steps,
                  refine_steps=a.refine_steps, rounds=a.rounds, delta=a.delta, clip_max=a.clip_max, out=a.out,
-                 progress=not a.no_progress, verbose=a.verbose)
+                 progress=not a.no_progress, verbose=a.verbose, logger=a.logger)
     for m in cfg.methods:
         if m not in METHODS:
             p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
@@ -331,5 +338,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     (out / "results.md").write_text(table + "\n")
     (out / "config.txt").write_text(repr(asdict(cfg)) + "\n")
     written = ", ".join(str(f) for f in [out / "results.csv", out / "results.md", *pictures])
-    print("\n" + table + f"\n\nwritten: {written}")
+    logs = describe(cfg.logger, out / "logs")
+    print("\n" + table + f"\n\nwritten: {written}" + (f"\n{logs}" if logs else ""))
     return rows

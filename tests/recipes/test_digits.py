@@ -66,3 +66,28 @@ def test_job_rejects_unknown_method() -> None:
     cmd = [sys.executable, "-m", "recipes.digits", "--methods", "magic"]
     proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 2 and "unknown method 'magic'" in proc.stderr
+
+
+@pytest.mark.parametrize("logger", ["csv", "tensorboard", "wandb"])
+def test_every_run_logs_its_metrics(tmp_path: Path, logger: str) -> None:
+    if logger != "csv":
+        pytest.importorskip(logger)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "WANDB_MODE": "offline"}
+    cmd = [sys.executable, "-m", "recipes.digits", "--methods", "bc,iswbc", "--settings", "pairflip:0.6", "--seeds", "0",
+           "--steps", "60", "--estimator-steps", "30", "--refine-steps", "30", "--rounds", "1", "--no-progress",
+           "--logger", logger, "--out", str(tmp_path)]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    logs = tmp_path / "logs"
+    assert f"logs ({logger}): {logs}" in proc.stdout
+    if logger == "csv":
+        with open(logs / "digits" / "pairflip_0.6-iswbc-s0" / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        for key in ("train/loss", "weights/ess", "disc/memorisation", "test/accuracy"):
+            assert any(r.get(key) for r in rows), key
+        assert (logs / "digits" / "pairflip_0.6-bc-s0" / "metrics.csv").exists()
+    elif logger == "tensorboard":
+        for run in ("pairflip_0.6-bc-s0", "pairflip_0.6-iswbc-s0"):
+            assert list((logs / "digits" / run).glob("events.out.tfevents.*")), run
+    else:
+        assert len(list((logs / "wandb").glob("offline-run-*"))) == 2
