@@ -32,6 +32,7 @@ NOISE = (
     r".*GPU available but not used.*",
     r".*The number of training batches .* is smaller than the logging interval.*",
     r".*`(eval_env|algorithm_name|description)` is set to None.*",  # Minari, on datasets written here
+    r".*Experiment logs directory .* exists and is not empty.*",  # a rerun replaces its own run's log
 )
 
 
