@@ -1,1 +1,1 @@
-"""What every recipe shares: the quiet progress view of a grid of runs."""
+"""What every recipe shares: the quiet progress view of a grid of runs, and its loggers."""

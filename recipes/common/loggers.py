@@ -2,7 +2,7 @@
 
 Each run gets its own logger (``save_dir/<name>/<version>``), so the callbacks' metrics
 (``disc/*``, ``weights/*``), the learner's loss and the run's final scores reach it, and
-:func:`log_weights` adds the run's weight histogram where the backend draws one
+:func:`finish` adds the run's weight histogram where the backend draws one
 (TensorBoard ``add_histogram``, ``wandb.Histogram``; the CSV logger gets the summary only)::
 
     logger = make_logger(args.logger, out / "logs", name="digits", version="symmetric_0.4-iswbc-s0")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import warnings
 from collections.abc import Iterator, Sequence
 
@@ -92,8 +93,6 @@ class GridProgress:
             self.bar.update(1)
 
     def write(self, line: str) -> None:
-        """Print a line above the bar without breaking it."""
-        if self.bar is not None and self.enabled:
-            self.bar.write(line)
-        else:
-            print(line, flush=True)
+        """Print a line (to stdout) above the bar without breaking it; a plain print when there is none."""
+        tqdm.write(line)
+        sys.stdout.flush()  # a grid's log file gets each line as its run ends

@@ -200,7 +200,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
         m = disc.weight_metrics()
         row |= {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"], "mean_w_clean": m["weights/mean_clean"],
                 "mean_w_corrupted": m["weights/mean_corrupted"], "auc_clean_vs_corrupted": m["weights/auc_clean_vs_corrupted"]}
-        if method == "iswbc" and disc.weights is not None:  # what `suspects` draws; not a CSV column
+        if method == "iswbc" and seed == cfg.seeds[0] and disc.weights is not None:  # `suspects`; not a CSV column
             union = train
             assert isinstance(union, UnionDataset)
             x = torch.cat([expert["obs"], supp["obs"]])
@@ -327,7 +327,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     pictures = []
     for r in rows:
         info = r.pop("_suspects", None)
-        if info is not None and r["seed"] == cfg.seeds[0]:
+        if info is not None:
             pictures += write_suspects(info, out, str(r["setting"]).replace(":", "_"))
     with open(out / "results.csv", "w", newline="") as f:
         keys = list(dict.fromkeys(k for r in rows for k in r))

@@ -101,9 +101,19 @@ def load_minari(dataset_id: str) -> list[Trajectory]:
     import minari
 
     root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+    out = []
     try:
-        ds = minari.load_dataset(dataset_id)
-        episodes = list(ds.iterate_episodes())
+        for ep in minari.load_dataset(dataset_id).iterate_episodes():  # converted one at a time: no second copy
+            o = np.asarray(ep.observations, dtype=np.float32)
+            out.append(
+                {
+                    "obs": o[:-1],
+                    "next_obs": o[1:],
+                    "action": np.asarray(ep.actions, dtype=np.float32),
+                    "reward": np.asarray(ep.rewards, dtype=np.float32),
+                    "terminal": np.asarray(ep.terminations, dtype=np.bool_),
+                }
+            )
     except FileNotFoundError:
         raise FileNotFoundError(
             f"the Minari dataset {dataset_id!r} is not in MINARI_DATASETS_PATH ({root}): download it with "
@@ -114,20 +124,8 @@ def load_minari(dataset_id: str) -> list[Trajectory]:
             f"cannot read the Minari dataset {dataset_id!r} in {root} ({type(err).__name__}: {err}); "
             "delete its folder and write or download it again"
         ) from err
-    if not episodes:
+    if not out:
         raise ValueError(f"the Minari dataset {dataset_id!r} has no episodes")
-    out = []
-    for ep in episodes:
-        o = np.asarray(ep.observations, dtype=np.float32)
-        out.append(
-            {
-                "obs": o[:-1],
-                "next_obs": o[1:],
-                "action": np.asarray(ep.actions, dtype=np.float32),
-                "reward": np.asarray(ep.rewards, dtype=np.float32),
-                "terminal": np.asarray(ep.terminations, dtype=np.bool_),
-            }
-        )
     return out
 
 

@@ -39,7 +39,6 @@ from lightning_iswbc import (
     batch_collate,
     make_union,
 )
-from lightning_iswbc.estimators import make_estimator
 from recipes.mujoco.data import OfflineData, load_hdf5, load_minari, make_setting
 from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
@@ -166,8 +165,8 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
                 )
             )
         elif cfg.method == "iswbc_xfit":
-            chosen = {"estimator": make_estimator(cfg.estimator)} if cfg.estimator else {}
-            callbacks.append(DiscriminatorCallback(data.expert, train_set, seed=cfg.seed, **chosen, **cfg.extra))
+            callbacks.append(DiscriminatorCallback(data.expert, train_set, estimator=cfg.estimator or "auto", seed=cfg.seed,
+                                                   **cfg.extra))  # fmt: skip
         elif cfg.method == "demodice":
             # Cost network BCE + interpolate GP 0.1, ν with γ = 0.99 and α = 0 (published).
             callbacks.append(DemoDICECallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
