@@ -37,6 +37,7 @@ from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, UnionDatas
 from lightning_iswbc.estimators import FactorisedClassifierRatio
 from recipes.common.loggers import KINDS, describe, finish, make_logger
 from recipes.common.progress import GridProgress, quiet_lightning
+from recipes.common.suspects import write_suspects
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
 
@@ -206,52 +207,10 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
             x = torch.cat([expert["obs"], supp["obs"]])
             with torch.no_grad():
                 pred = model.net(x).argmax(1)
-            row["_suspects"] = {"image": x.reshape(-1, 8, 8), "label": torch.cat([expert["action"], supp["action"]]),
+            row["_suspects"] = {"image": x.reshape(-1, 8, 8), "given_label": torch.cat([expert["action"], supp["action"]]),
                                 "prediction": pred, "weight": disc.weights.detach().cpu(),
                                 "trusted": union.is_expert, "corrupted": union.is_corrupted}  # fmt: skip
     return row
-
-
-def write_suspects(info: dict[str, torch.Tensor], out: Path, tag: str, count: int = 32) -> tuple[Path, Path]:
-    """``weights_<tag>.csv`` (every training sample's weight, given label, the classifier's
-    prediction, trusted and corrupted flags) and ``suspects_<tag>.png``: the ``count``
-    lowest-weight supplementary images with their given label and the prediction, framed red
-    where the label really was corrupted (known here because we made the noise)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    csv_path, png_path = out / f"weights_{tag}.csv", out / f"suspects_{tag}.png"
-    w, label, pred = info["weight"], info["label"], info["prediction"]
-    trusted, corrupted = info["trusted"], info["corrupted"]
-    with open(csv_path, "w", newline="") as f:
-        wr = csv.writer(f)
-        wr.writerow(["index", "weight", "given_label", "prediction", "trusted", "corrupted"])
-        for i in range(len(w)):
-            wr.writerow([i, f"{float(w[i]):.6g}", int(label[i]), int(pred[i]), int(trusted[i]), int(corrupted[i])])
-    supp = (~trusted).nonzero().squeeze(1)
-    order = supp[torch.argsort(w[supp], stable=True)][:count]
-    cols = 8
-    rows = -(-len(order) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.3, rows * 1.8), squeeze=False)
-    for ax in axes.flat:
-        ax.axis("off")
-    for ax, i in zip(axes.flat, order.tolist()):
-        ax.imshow(info["image"][i].numpy(), cmap="gray_r", vmin=0, vmax=1)
-        ax.set_title(f"label {int(label[i])} · pred {int(pred[i])}\nw {float(w[i]):.2g}", fontsize=7)
-        ax.axis("on")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for spine in ax.spines.values():
-            spine.set_color("tab:red" if bool(corrupted[i]) else "tab:green")
-            spine.set_linewidth(2)
-    hit = int(corrupted[order].sum())
-    fig.suptitle(f"{tag}: the {len(order)} lowest-weight training images ({hit} truly mislabelled, framed red)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=110)
-    plt.close(fig)
-    return csv_path, png_path
 
 
 # ---------------------------------------------------------------------------- table
@@ -328,7 +287,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     for r in rows:
         info = r.pop("_suspects", None)
         if info is not None:
-            pictures += write_suspects(info, out, str(r["setting"]).replace(":", "_"))
+            tag, image = str(r["setting"]).replace(":", "_"), info.pop("image")
+            pictures += write_suspects(out / f"weights_{tag}.csv", out / f"suspects_{tag}.png",
+                                       lambda i, image=image: image[i].numpy(), **info, cmap="gray_r",
+                                       title=f"digits {r['setting']}, ISW-BC seed {r['seed']}")
     with open(out / "results.csv", "w", newline="") as f:
         keys = list(dict.fromkeys(k for r in rows for k in r))
         w = csv.DictWriter(f, fieldnames=keys)

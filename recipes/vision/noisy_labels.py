@@ -14,15 +14,16 @@ be believed), else from all images before any noise is injected.
 
 Writes into ``--out``: ``results.csv`` (resumable), ``results.md`` (test accuracy, mean ±
 std over seeds, and how the weights separate clean from noisy samples when the noise is
-known), ``weight_histograms.png`` and ``weights.csv`` (``id, label, weight, trusted``, plus
-``true_label, noisy`` when the noise was injected): sort it by weight to see, and relabel,
-what the discriminator distrusts.
+known), ``weight_histograms.png``, ``weights.csv`` (``id, weight, given_label, prediction,
+trusted``, plus ``corrupted, true_label`` when the noise was injected): sort it by weight to
+see, and relabel, what the discriminator distrusts; and ``suspects.png``, the 32 lowest-weight
+supplementary images with their given label and the prediction
+(:mod:`recipes.common.suspects`).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import logging
 import warnings
 from dataclasses import dataclass, replace
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from recipes.common.suspects import write_suspects
 from recipes.vision.benchmark import STANDIN_BACKBONE, STANDIN_TRAIN
 from recipes.vision.data import ImageSet, digits_domains, hf_image_dataset, image_folder
 from recipes.vision.features import BackboneSpec, extract_features
@@ -141,6 +143,8 @@ def main(cfg: Config) -> str:
             r = run_method(method, part["e"], part["s"], part["t"], len(images.classes), cfg.train, seed, corrupted)
             if r.weights is not None:
                 np.save(cfg.out / "weights" / f"{method}_seed{seed}.npy", r.weights.numpy())
+            if r.predictions is not None:
+                np.save(cfg.out / "weights" / f"{method}_seed{seed}_prediction.npy", r.predictions.numpy())
             row = {"dataset": name, "method": method, "seed": seed, "accuracy": f"{r.accuracy:.4f}",
                    "n_trusted": int(is_trusted.sum()), "n_supplementary": int(supp.sum()), "n_test": int(is_test.sum()),
                    "noise_rate": cfg.noise_rate, "seconds": f"{r.seconds:.1f}",
@@ -173,21 +177,41 @@ def write_report(cfg: Config, name: str, images: ImageSet, is_trusted: np.ndarra
     runs = [np.load(f) for s in cfg.seeds if (f := cfg.out / "weights" / f"iswbc_seed{s}.npy").is_file()]
     if runs:
         w = np.mean(runs, axis=0)  # averaged over seeds: a steadier ranking to relabel from
-        with (cfg.out / "weights.csv").open("w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(["id", "label", "weight", "trusted", *(["true_label", "noisy"] if known else [])])
-            for j, i in enumerate(union_idx):
-                extra = [int(images.labels[i]), int(is_noisy[i])] if known else []
-                writer.writerow([images.ids[i], int(labels[i]), f"{w[j]:.6g}", int(is_trusted[i]), *extra])
+        write_suspects(cfg.out / "weights.csv", cfg.out / "suspects.png", lambda j: _thumbnail(images, union_idx[j]),
+                       weight=torch.as_tensor(w), given_label=torch.as_tensor(labels[union_idx]),
+                       prediction=_vote(cfg), trusted=torch.as_tensor(is_trusted[union_idx]),
+                       corrupted=torch.as_tensor(is_noisy[union_idx]) if known else None,
+                       true_label=torch.as_tensor(images.labels[union_idx]) if known else None,
+                       ids=[images.ids[i] for i in union_idx], class_names=images.classes,
+                       title=f"{name}, ISW-BC weight (mean over {len(runs)} seed{'s' * (len(runs) > 1)})")  # fmt: skip
         src = np.where(is_trusted[union_idx], "trusted",
                        np.where(is_noisy[union_idx], "noisy", "clean" if known else "supplementary"))
         plot_weight_histograms({name: (runs[0], src)}, cfg.out / "weight_histograms.png",
                                f"ISW-BC weights ({name}, seed {cfg.seeds[0]})")
         text += [f"`weights.csv`: ISW-BC weight of each of the {len(union_idx)} training images (mean over "
-                 f"{len(runs)} seeds)."]
+                 f"{len(runs)} seeds) with the classifiers' prediction; `suspects.png`: the 32 lowest-weight "
+                 "supplementary images."]
     md = "\n".join(text)
     (cfg.out / "results.md").write_text(md)
     return md
+
+
+def _vote(cfg: Config) -> torch.Tensor | None:
+    """The ISW-BC classifiers' prediction of every training image, by majority over the seeds
+    (ties: the lower class); ``None`` when no run kept its predictions (an older output folder)."""
+    runs = [np.load(f) for s in cfg.seeds if (f := cfg.out / "weights" / f"iswbc_seed{s}_prediction.npy").is_file()]
+    if not runs:
+        return None
+    votes = np.stack(runs)  # [seeds, n]
+    counts = np.stack([(votes == k).sum(0) for k in range(int(votes.max()) + 1)])
+    return torch.as_tensor(counts.argmax(0))
+
+
+def _thumbnail(images: ImageSet, i: int, size: int = 128) -> np.ndarray:
+    """Image ``i`` at most ``size`` pixels a side: the suspects' grid needs no more."""
+    im = images.load(int(i))
+    im.thumbnail((size, size))
+    return np.asarray(im)
 
 
 def parse_args(argv: list[str] | None = None) -> Config:

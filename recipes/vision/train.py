@@ -159,12 +159,15 @@ class RunResult:
         weights: ISW-BC / DWBC weight of every union sample (trusted first), or ``None``.
         metrics: weight and discriminator metrics (``weights/...``, ``disc/...``).
         seconds: wall time of the run.
+        predictions: the trained classifier's label for every union sample (trusted first, the
+            order of ``weights``) when there are weights, else ``None``: the suspects' picture.
     """
 
     accuracy: float
     weights: Tensor | None
     metrics: dict[str, float]
     seconds: float
+    predictions: Tensor | None = None
 
 
 def _sgd_kwargs(cfg: TrainConfig) -> dict[str, float]:
@@ -244,10 +247,12 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
     with torch.no_grad():
         pred = model.to("cpu")(test["features"]).argmax(1)
     acc = float((pred == test["label"]).float().mean())
-    weights, metrics = None, {}
+    weights, metrics, union_pred = None, {}, None
     if callbacks:
         cb = callbacks[0]
         weights = cb.weights
         disc = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("disc/")}
         metrics = {**cb.weight_metrics(), **disc}
-    return RunResult(acc, weights, metrics, time.perf_counter() - start)
+        with torch.no_grad():
+            union_pred = model(torch.cat([expert["features"], supplementary["features"]])).argmax(1)
+    return RunResult(acc, weights, metrics, time.perf_counter() - start, union_pred)

@@ -58,6 +58,7 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
     with open(tmp_path / "weights_pairflip_0.6.csv") as f:
         weights = list(csv.DictReader(f))
     assert len(weights) == 1797 - round(0.3 * 1797) and sum(int(r["trusted"]) for r in weights) == 100
+    assert list(weights[0]) == ["id", "weight", "given_label", "prediction", "trusted", "corrupted"]
     assert all(float(r["weight"]) >= 0 for r in weights)
     assert (tmp_path / "suspects_pairflip_0.6.png").stat().st_size > 10_000
 

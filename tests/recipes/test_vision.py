@@ -279,13 +279,19 @@ def test_noisy_labels_on_an_image_folder_writes_weights_csv(tmp_path: Path) -> N
           "--image-size", "16", "--trusted-fraction", "0.2", "--noise-rate", "0.4", "--epochs", "3",
           "--disc-epochs", "2", "--seeds", "0", "--out", str(out)]))
     rows = list(csv.DictReader((out / "weights.csv").open()))
-    assert len(rows) == 72 and list(rows[0]) == ["id", "label", "weight", "trusted", "true_label", "noisy"]
+    assert len(rows) == 72  # one row per training image: 90 less the 18 test images
+    assert list(rows[0]) == ["id", "weight", "given_label", "prediction", "trusted", "corrupted", "true_label"]
+    assert len({r["id"] for r in rows}) == 72 and all(r["id"].endswith(".png") for r in rows)
     assert sum(int(r["trusted"]) for r in rows) == 14
-    noisy = [r for r in rows if r["noisy"] == "1"]
-    assert noisy and all(r["label"] != r["true_label"] for r in noisy)
-    assert all(r["label"] == r["true_label"] for r in rows if r["trusted"] == "1")
+    assert {r["prediction"] for r in rows} <= {"0", "1", "2"}
+    noisy = [r for r in rows if r["corrupted"] == "1"]
+    assert noisy and all(r["given_label"] != r["true_label"] for r in noisy)
+    assert all(r["given_label"] == r["true_label"] for r in rows if r["corrupted"] == "0")
+    assert all(r["corrupted"] == "0" for r in rows if r["trusted"] == "1")
     assert "AUC clean vs noisy" in (out / "results.md").read_text()
     assert (out / "weight_histograms.png").is_file()
+    with Image.open(out / "suspects.png") as im:  # the 32 lowest-weight supplementary images, 8 a row
+        assert im.format == "PNG" and im.size[0] > 1000 and im.size[1] > 700
 
 
 def test_noisy_labels_trusted_list_and_errors(tmp_path: Path) -> None:
