@@ -1,0 +1,151 @@
+"""One grid runner for every recipe: resume, refusal to mix arguments, ``--jobs N``, one quiet view.
+
+A grid is a list of :class:`Cell`: a name (its result file), a label (its line on the
+progress bar), the arguments of the recipe's run function, and the settings its result depends
+on. Each finished run is written atomically, by the process that ran it, to
+``<out>/runs/<name>.json`` (the run's row plus its ``settings``)::
+
+    cells = [Cell(f"{c.env}_{c.method}_s{c.seed}", f"{c.env} {c.method} s{c.seed}", (c,), settings(c)) for c in cfgs]
+    rows = run_grid(cells, run, out, jobs=2, line=lambda row: f"return {row['return']:.0f}")
+
+Resumable: a cell whose file exists is not run again, so a killed grid continues where it
+stopped and several grids may share one folder; a finished cell made with other settings
+(e.g. other ``--steps``) stops the grid before anything runs, with the settings that differ.
+``run`` is a module-level function (``--jobs`` > 1 runs it in fresh ``spawn`` processes).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from recipes.common.progress import GridProgress, quiet_lightning
+
+__all__ = ["Cell", "MixedGridError", "load_runs", "run_grid"]
+
+
+class MixedGridError(SystemExit):
+    """A finished run in the output folder was made with other settings than this grid's."""
+
+
+@dataclass
+class Cell:
+    """One run of a grid.
+
+    Attributes:
+        name: file stem of its result (``<out>/runs/<name>.json``); unique in the grid.
+        label: what the progress bar and the log line call it.
+        args: positional arguments of the run function (picklable).
+        settings: everything its result depends on (JSON-able), checked on resume.
+    """
+
+    name: str
+    label: str
+    args: tuple[Any, ...]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def _path(out: Path, cell: Cell) -> Path:
+    return out / "runs" / f"{cell.name}.json"
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def load_runs(out: str | Path) -> list[dict[str, Any]]:
+    """Every finished run's row in ``<out>/runs`` (by file name)."""
+    return [json.loads(p.read_text()) for p in sorted((Path(out) / "runs").glob("*.json"))]
+
+
+def _work(fn: Callable[..., dict[str, Any]], args: tuple[Any, ...], settings: dict[str, Any], path: str,
+          verbose: bool) -> dict[str, Any]:  # fmt: skip
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with quiet_lightning(verbose):
+        row = fn(*args)
+    row["settings"] = settings  # what a resumed grid checks its finished runs against
+    tmp = Path(path + ".tmp")
+    tmp.write_text(json.dumps(row, default=str))
+    tmp.replace(path)  # atomic: a half-written run never counts as done
+    return row
+
+
+def _call(fn: Callable[..., Any], *args: Any) -> tuple[bool, Any]:
+    """``(True, fn(*args))``, or ``(False, error)``: one broken cell should not lose the grid."""
+    try:
+        return True, fn(*args)
+    except Exception as err:
+        return False, f"{type(err).__name__}: {err}"
+
+
+def pending(cells: Sequence[Cell], out: Path) -> list[Cell]:
+    """The cells without a result; raises :class:`MixedGridError` if a finished one differs."""
+    todo = []
+    for c in cells:
+        path = _path(out, c)
+        if not path.exists():
+            todo.append(c)
+            continue
+        saved = json.loads(path.read_text())
+        done = saved.get("settings", saved.get("config", {}))  # "config": the MuJoCo grid's files before this runner
+        want = _jsonable(c.settings)
+        diff = [k for k, v in want.items() if k in done and done[k] != v]
+        if diff:
+            raise MixedGridError(f"{path} was run with other settings ({', '.join(f'{k}={done[k]!r}' for k in diff)}) "
+                                 f"than this grid's ({', '.join(f'{k}={want[k]!r}' for k in diff)}); "
+                                 "pass the same arguments, or use another --out for these")  # fmt: skip
+    return todo
+
+
+def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str | Path, *, jobs: int = 1,
+             progress: bool = True, verbose: bool = False, line: Callable[[dict[str, Any]], str] | None = None,
+             ) -> tuple[list[dict[str, Any]], int]:  # fmt: skip
+    """Run the cells not yet done under ``out`` and return (every cell's row, failures).
+
+    Args:
+        cells: the grid, in the order to run it (seed-major keeps a stopped grid balanced).
+        fn: ``fn(*cell.args) -> row`` (a dict, JSON-able).
+        out: output folder; results go to ``out/runs``.
+        jobs: runs at a time, one ``spawn`` process each (1: in this process, no start-up cost).
+        progress: one bar over the runs (else only a line per finished run).
+        verbose: Lightning's own output for every run.
+        line: what to say about a finished run, after its label.
+
+    Returns:
+        The rows of every cell with a result (old ones included) in cell order, and how many
+        runs failed (their errors were printed; the rest of the grid still ran).
+    """
+    out = Path(out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    names = [c.name for c in cells]
+    if len(set(names)) != len(names):
+        raise ValueError("two cells of the grid have the same name")
+    todo = pending(cells, out)
+    print(f"{len(todo)} runs to do, {len(cells) - len(todo)} done already ({jobs} at a time)", flush=True)
+    failed = 0
+    if todo:
+        with GridProgress([c.label for c in todo], enabled=progress) as bar:
+
+            def show(c: Cell, ok: bool, res: Any) -> None:
+                nonlocal failed
+                failed += not ok
+                bar.write(f"{c.label}: {line(res) if line else 'done'}" if ok else f"{c.label}: FAILED {res}")
+
+            if jobs <= 1:
+                for c in todo:
+                    with bar.run(c.label):
+                        show(c, *_call(_work, fn, c.args, c.settings, str(_path(out, c)), verbose))
+            else:
+                ctx = mp.get_context("spawn")
+                with ctx.Pool(jobs, maxtasksperchild=1) as pool:
+                    handles = [pool.apply_async(_work, (fn, c.args, c.settings, str(_path(out, c)), verbose)) for c in todo]
+                    for c, h in zip(todo, handles):
+                        with bar.run(c.label):  # runs finish in about this order
+                            show(c, *_call(h.get))
+    rows = [json.loads(p.read_text()) for c in cells if (p := _path(out, c)).exists()]
+    return rows, failed

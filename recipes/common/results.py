@@ -1,0 +1,206 @@
+"""One results writer for every recipe: ``results.csv``, Markdown tables of mean ± std, the paper's column.
+
+::
+
+    write_csv(out / "results.csv", rows, COLUMNS)
+    md = summary(rows, by=("env", "setting", "method"),
+                 columns=[count(), Stat("return", "return", digits=0), Stat("normalised (%)", "normalized_score", scale=100),
+                          paper_column("paper", paper_cell)])
+    write_markdown(out / "results.md", md)
+
+``summary`` groups the rows by some keys (one table row per group, in first-seen order
+unless ``order`` says otherwise) and reduces each column over the group's rows (the seeds);
+``pivot`` puts one key across the columns (a game, a trusted domain).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import statistics
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "Column",
+    "Stat",
+    "count",
+    "group",
+    "markdown",
+    "mean_std",
+    "paper_column",
+    "pivot",
+    "read_csv",
+    "summary",
+    "write_csv",
+    "write_markdown",
+]
+
+
+def _floats(values: Iterable[Any]) -> list[float]:
+    out = []
+    for v in values:
+        if v in (None, ""):
+            continue
+        x = float(v)
+        if not math.isnan(x):
+            out.append(x)
+    return out
+
+
+def mean_std(values: Iterable[Any], digits: int = 1, scale: float = 1.0, ddof: int = 0, count: bool = False) -> str:
+    """``"mean ± std"`` of the values (blank and NaN ones left out; ``"–"`` when none is left).
+
+    Args:
+        values: numbers or numeric strings (a CSV's cells).
+        digits: decimals of both numbers.
+        scale: multiply first (100: a fraction as %).
+        ddof: 0 for the population std (numpy's default), 1 for the sample std.
+        count: append ``(n=k)``.
+    """
+    xs = [scale * x for x in _floats(values)]
+    if not xs:
+        return "–"
+    mu = statistics.fmean(xs)
+    sd = (statistics.pstdev(xs) if ddof == 0 else statistics.stdev(xs)) if len(xs) > ddof else 0.0
+    return f"{mu:.{digits}f} ± {sd:.{digits}f}" + (f" (n={len(xs)})" if count else "")
+
+
+@dataclass(frozen=True)
+class Stat:
+    """A column of a summary: ``header``, reduced over a group's rows from each row's ``key``.
+
+    Attributes:
+        header: the column's title.
+        key: the row field it reads.
+        digits, scale, ddof: as :func:`mean_std`.
+        mean: a format spec (``".3g"``): print the mean alone, so formatted.
+        count: append ``(n=k)``.
+    """
+
+    header: str
+    key: str
+    digits: int = 1
+    scale: float = 1.0
+    ddof: int = 0
+    mean: str = ""
+    count: bool = False
+
+    def cell(self, key: tuple[Any, ...], rows: Sequence[dict[str, Any]]) -> str:
+        xs = _floats(r.get(self.key) for r in rows)
+        if self.mean:
+            return format(self.scale * statistics.fmean(xs), self.mean) if xs else "–"
+        return mean_std(xs, self.digits, self.scale, self.ddof, self.count)
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of a summary computed from the group's key and rows: the paper's number, a count.
+
+    Attributes:
+        header: the column's title.
+        fn: ``fn(group_key, rows) -> str``.
+    """
+
+    header: str
+    fn: Callable[[tuple[Any, ...], Sequence[dict[str, Any]]], str]
+
+    def cell(self, key: tuple[Any, ...], rows: Sequence[dict[str, Any]]) -> str:
+        return self.fn(key, rows)
+
+
+def count(header: str = "seeds") -> Column:
+    """A column with the number of runs in each group."""
+    return Column(header, lambda key, rows: str(len(rows)))
+
+
+def paper_column(header: str, fn: Callable[..., str]) -> Column:
+    """The paper's column: ``fn(*group_key) -> str`` (``''`` where the paper has no such cell)."""
+    return Column(header, lambda key, rows: fn(*key))
+
+
+def group(rows: Iterable[dict[str, Any]], by: Sequence[str]) -> dict[tuple[Any, ...], list[dict[str, Any]]]:
+    """Rows by the values of ``by``, in first-seen order."""
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(tuple(r[k] for k in by), []).append(r)
+    return groups
+
+
+def markdown(header: Sequence[str], body: Iterable[Sequence[Any]]) -> str:
+    """A Markdown table."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in body])
+
+
+def summary(rows: Sequence[dict[str, Any]], by: Sequence[str], columns: Sequence[Stat | Column],
+            order: Callable[[tuple], Any] | None = None, headers: Sequence[str] | None = None) -> str:  # fmt: skip
+    """One row per group of ``by``: the group's keys, then each column over the group's rows.
+
+    Args:
+        rows: one per run.
+        by: keys of a group (its first columns).
+        columns: :class:`Stat` (mean ± std over the group), :class:`Column` (:func:`paper_column`, :func:`count`).
+        order: sort key of the groups (default: first seen).
+        headers: titles of the ``by`` columns (default: the keys).
+    """
+    groups = group(rows, by)
+    keys = sorted(groups, key=order) if order else list(groups)
+    header = [*(headers or by), *(c.header for c in columns)]
+    return markdown(header, [[*k, *(c.cell(k, groups[k]) for c in columns)] for k in keys])
+
+
+def pivot(rows: Sequence[dict[str, Any]], by: Sequence[str], across: str, stat: Stat, columns: Sequence[Any] | None = None,
+          extra: Sequence[tuple[str, Callable[[tuple, dict[Any, list[dict[str, Any]]]], str]]] = (),
+          order: Callable[[tuple], Any] | None = None, headers: Sequence[str] | None = None,
+          leading: Sequence[Sequence[str]] = ()) -> str:  # fmt: skip
+    """One row per group of ``by``, one column per value of ``across``, each cell ``stat`` over its rows.
+
+    Args:
+        extra: trailing columns ``(header, fn(group_key, {across value: rows}) -> str)`` (an average, say).
+        columns: the values of ``across`` in column order (default: sorted).
+        leading: rows to put first, already formatted (reference scores).
+    """
+    cols = list(columns) if columns is not None else sorted({r[across] for r in rows})
+    groups = group(rows, by)
+    keys = sorted(groups, key=order) if order else list(groups)
+    body = [list(r) for r in leading]
+    for k in keys:
+        cells = {c: [r for r in groups[k] if r[across] == c] for c in cols}
+        body.append([*k, *(stat.cell(k, cells[c]) for c in cols), *(fn(k, cells) for _, fn in extra)])
+    return markdown([*(headers or by), *map(str, cols), *(h for h, _ in extra)], body)
+
+
+def read_csv(path: str | Path) -> list[dict[str, str]]:
+    """Rows of a CSV file (empty when there is none)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_csv(path: str | Path, rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> Path:
+    """Write ``rows`` atomically; columns: ``columns``, else every scalar key in first-seen order
+    (lists and mappings, such as learning curves, stay in the per-run files)."""
+    path = Path(path)
+    if columns is None:
+        columns = list(dict.fromkeys(k for r in rows for k, v in r.items() if not isinstance(v, (list, dict, tuple))))
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(columns), extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in columns})
+    os.replace(tmp, path)
+    return path
+
+
+def write_markdown(path: str | Path, text: str) -> Path:
+    """Write a Markdown report (with a final newline)."""
+    path = Path(path)
+    path.write_text(text if text.endswith("\n") else text + "\n")
+    return path

@@ -1,0 +1,110 @@
+"""The shared recipe machinery: the command line from a dataclass, the grid runner, the results writer."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import yaml
+
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.grid import Cell, MixedGridError, run_grid
+from recipes.common.results import Stat, count, mean_std, paper_column, pivot, read_csv, summary, write_csv
+
+
+@dataclass
+class Toy:
+    """A toy config.
+
+    Attributes:
+        steps: gradient steps.
+        names: methods to run.
+    """
+
+    steps: int = 10
+    names: tuple[str, ...] = ("a", "b")
+    rate: float | None = None
+    """A rate, or none."""
+    seed: int = 0
+    flag: bool = False
+
+
+def _cli() -> CLI:
+    cli = CLI("toy")
+    cli.add(Toy, axes={"seed": "seeds"})
+    cli.add(GridOptions)
+    return cli
+
+
+def test_flags_docs_lists_and_bools(capsys: pytest.CaptureFixture) -> None:
+    args = _cli().parse(["--steps", "3", "--names", "x,y", "--seeds", "0,1,2", "--flag", "--no-progress", "--rate", "0.5"])
+    toy, opts = args.make(Toy), args.make(GridOptions)
+    assert (toy.steps, toy.names, toy.rate, toy.flag, toy.seed) == (3, ("x", "y"), 0.5, True, 0)
+    assert args.axis("seeds") == [0, 1, 2] and opts.progress is False and opts.logger == "csv"
+    assert _cli().parse(["--names", "[p, q]"]).make(Toy).names == ("p", "q")
+    with pytest.raises(SystemExit):
+        _cli().parse(["--help"])
+    text = capsys.readouterr().out
+    for doc in ("gradient steps.", "methods to run.", "A rate, or none.", "--no-progress", "--config"):
+        assert doc in text, doc
+    with pytest.raises(SystemExit):
+        _cli().parse(["--seeds", "a,b"])
+    assert "comma-separated list of int" in capsys.readouterr().err
+
+
+def test_config_round_trip(tmp_path: Path) -> None:
+    cli = _cli()
+    args = cli.parse(["--steps", "7", "--seeds", "3,4", "--logger", "none", "--out", str(tmp_path)])
+    first = cli.save(tmp_path / "config.yaml", args, args.make(Toy))
+    saved = yaml.safe_load(first.read_text())
+    assert saved["steps"] == 7 and saved["seeds"] == [3, 4] and saved["names"] == ["a", "b"] and "config" not in saved
+    again = cli.parse(["--config", str(first)])
+    assert again.make(Toy) == args.make(Toy) and again.axis("seeds") == [3, 4]
+    second = cli.save(tmp_path / "again.yaml", again, again.make(Toy))
+    assert second.read_text() == first.read_text()
+    assert cli.parse(["--config", str(first), "--steps", "9"]).make(Toy).steps == 9  # a flag after it wins
+
+
+def test_presets_say_what_was_given() -> None:
+    cli = CLI()
+    cli.add(Toy, presets=True)
+    args = cli.parse(["--steps", "4"])
+    assert args.given(Toy) == {"steps": 4}
+
+
+def _square(x: int) -> dict:
+    return {"x": x, "y": x * x}
+
+
+def test_grid_resumes_refuses_mixing_and_runs_in_processes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    cells = [Cell(f"x{i}", f"x={i}", (i,), {"scale": 1}) for i in range(3)]
+    rows, failed = run_grid(cells, _square, tmp_path, progress=False, line=lambda r: f"y {r['y']}")
+    assert failed == 0 and [r["y"] for r in rows] == [0, 1, 4]
+    assert "x=2: y 4" in capsys.readouterr().out
+    assert json.loads((tmp_path / "runs" / "x1.json").read_text())["settings"] == {"scale": 1}
+    rows, _ = run_grid(cells, _square, tmp_path, progress=False)
+    assert "0 runs to do, 3 done already" in capsys.readouterr().out and len(rows) == 3
+    with pytest.raises(MixedGridError, match=r"other settings \(scale=1\) than this grid's \(scale=2\)"):
+        run_grid([Cell("x0", "x=0", (0,), {"scale": 2})], _square, tmp_path, progress=False)
+    more = [*cells, Cell("x3", "x=3", (3,), {"scale": 1}), Cell("x4", "x=4", (4,), {"scale": 1})]
+    rows, failed = run_grid(more, _square, tmp_path, jobs=2, progress=False)
+    assert failed == 0 and [r["y"] for r in rows] == [0, 1, 4, 9, 16]
+    rows, failed = run_grid([Cell("bad", "bad", ("s",), {})], _square, tmp_path, progress=False)
+    assert failed == 1 and rows == [] and "bad: FAILED TypeError" in capsys.readouterr().out
+
+
+def test_results_tables_and_csv(tmp_path: Path) -> None:
+    rows = [{"m": "bc", "g": "A", "acc": 0.5, "curve": [1, 2]}, {"m": "bc", "g": "A", "acc": 0.7},
+            {"m": "bc", "g": "B", "acc": ""}, {"m": "iswbc", "g": "A", "acc": 0.9}]  # fmt: skip
+    assert mean_std([0.5, 0.7], scale=100) == "60.0 ± 10.0" and mean_std([0.5, 0.7], ddof=1, digits=2) == "0.60 ± 0.14"
+    assert mean_std(["", "nan"]) == "–" and mean_std([1.0], count=True) == "1.0 ± 0.0 (n=1)"
+    columns = [count(), Stat("acc (%)", "acc", scale=100), paper_column("paper", lambda m: m.upper())]
+    md = summary(rows, by=("m",), columns=columns)
+    assert md.splitlines()[0] == "| m | seeds | acc (%) | paper |" and "| bc | 3 | 60.0 ± 10.0 | BC |" in md
+    wide = pivot(rows, by=("m",), across="g", stat=Stat("acc", "acc", mean=".2f"))
+    assert "| m | A | B |" in wide and "| bc | 0.60 | – |" in wide and "| iswbc | 0.90 | – |" in wide
+    path = write_csv(tmp_path / "results.csv", rows)
+    back = read_csv(path)
+    assert list(back[0]) == ["m", "g", "acc"] and back[1]["acc"] == "0.7"  # the curve stays in the per-run file
