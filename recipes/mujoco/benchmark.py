@@ -17,10 +17,6 @@ made with other arguments, e.g. ``--steps``, stops the grid with an error instea
 
 from __future__ import annotations
 
-import argparse
-import csv
-import json
-import multiprocessing as mp
 import os
 import sys
 from collections import defaultdict
@@ -30,9 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from recipes.common.progress import GridProgress, quiet_lightning
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.grid import Cell, pending, run_grid
+from recipes.common.loggers import describe
+from recipes.common.progress import quiet_lightning
+from recipes.common.results import Stat, count, paper_column, summary, write_csv, write_markdown
 from recipes.mujoco.data import SETTINGS
-from recipes.mujoco.train import METHODS, Config
+from recipes.mujoco.experts import ensure_minari
+from recipes.mujoco.train import METHODS, Config, run, run_name
 
 COLUMNS = [
     "env",
@@ -101,65 +102,14 @@ def paper_cell(env: str, setting: str, method: str) -> str:
     return f"{score[0]} ({score[1]:.0f}%)" if score else ""
 
 
-def run_path(out: Path, cfg: Config) -> Path:
-    return out / "runs" / f"{cfg.env}_{cfg.setting}_{cfg.method}_s{cfg.seed}.json"
-
-
-def _worker(cfg_dict: dict[str, Any], path: str, verbose: bool = False) -> str:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from recipes.mujoco.train import run
-
-    with quiet_lightning(verbose):
-        res = run(Config(**cfg_dict))
-    res["config"] = cfg_dict  # what a resumed grid checks its finished runs against
-    tmp = Path(path + ".tmp")
-    tmp.write_text(json.dumps(res))
-    tmp.replace(path)  # atomic: a half-written run never counts as done
-    return (
-        f"{cfg_dict['env']} {cfg_dict['setting']} {cfg_dict['method']} s{cfg_dict['seed']}: "
-        f"return {res['return']:.0f} ({100 * res['normalized_score']:.0f}%), {res['train_steps_per_s']:.0f} steps/s"
-    )
-
-
-def _call(fn, *args) -> tuple[bool, str]:
-    """``(True, fn(*args))``, or ``(False, error)``: one broken cell should not lose the grid."""
-    try:
-        return True, fn(*args)
-    except Exception as err:
-        return False, f"{type(err).__name__}: {err}"
-
-
-def load_results(out: Path) -> list[dict[str, Any]]:
-    return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
-
-
-def write_csv(out: Path, results: list[dict[str, Any]]) -> None:
-    with open(out / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for r in results:
-            w.writerow({k: r.get(k, "") for k in COLUMNS})
-
-
 def table(results: list[dict[str, Any]]) -> str:
     """Markdown: normalised score (%) mean ± std over seeds, one row per method per cell."""
-    cells: dict[tuple, list[dict]] = defaultdict(list)
-    for r in results:
-        cells[(r["env"], r["setting"], r["steps"], r["method"])].append(r)
-    lines = [
-        "| env | setting | steps | method | seeds | return | normalised (%) | paper: return (norm.) | steps/s |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
     order = {m: i for i, m in enumerate(METHODS)}
-    for (env, setting, steps, method), rs in sorted(cells.items(), key=lambda kv: (*kv[0][:3], order[kv[0][3]])):
-        ret = np.array([r["return"] for r in rs])
-        ns = 100 * np.array([r["normalized_score"] for r in rs])
-        sps = np.mean([r["train_steps_per_s"] for r in rs])
-        lines.append(
-            f"| {env} | {setting} | {steps} | {method} | {len(rs)} | {ret.mean():.0f} ± {ret.std():.0f} | "
-            f"{ns.mean():.1f} ± {ns.std():.1f} | {paper_cell(env, setting, method)} | {sps:.0f} |"
-        )
-    return "\n".join(lines) + "\n"
+    ours = [count(), Stat("return", "return", digits=0), Stat("normalised (%)", "normalized_score", scale=100)]
+    theirs = paper_column("paper: return (norm.)", lambda env, setting, steps, method: paper_cell(env, setting, method))
+    columns = [*ours, theirs, Stat("steps/s", "train_steps_per_s", mean=".0f")]
+    return summary(results, by=("env", "setting", "steps", "method"), columns=columns,
+                   order=lambda k: (*k[:3], order[k[3]])) + "\n"
 
 
 def paper_layout(results: list[dict[str, Any]]) -> str:
@@ -235,122 +185,70 @@ def plots(out: Path, results: list[dict[str, Any]]) -> None:
     plt.close(fig)
 
 
-def report(out: Path) -> str:
-    results = load_results(out)
-    write_csv(out, results)
+def report(out: Path, results: list[dict[str, Any]]) -> str:
+    """``results.csv``, ``results.md`` (both layouts) and the plots of ``results``; returns the Markdown."""
+    write_csv(out / "results.csv", results, COLUMNS)
     md = table(results)
     if results:
         md += "\nIn the paper's layout (normalised with our expert and random returns; the paper's with its own):\n\n"
         md += paper_layout(results)
-    (out / "results.md").write_text(md)
+    write_markdown(out / "results.md", md)
     if results:
         plots(out, results)
     return md
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--envs", default="Hopper-v5")
-    p.add_argument("--settings", default="noisy_expert")
-    p.add_argument("--methods", default="bc,nbcu,iswbc,oracle,demodice,dwbc")
-    p.add_argument("--seeds", default="0,1,2,3,4")
-    p.add_argument("--steps", type=int, default=20_000)
-    p.add_argument("--eval-every", type=int, default=5_000)
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--final-evals", type=int, default=3)
-    p.add_argument("--subsample", type=int, default=20)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--gp-coef", type=float, default=1.0, help="ISW-BC gradient penalty (code: 1, paper: 8)")
-    p.add_argument("--expert-dir", default=Config.expert_dir)
-    p.add_argument("--replay-source", default="", help="full_replay's data (default: the SAC expert's replay file)")
-    p.add_argument("--max-replay", type=int, default=Config.max_replay, help="full_replay keeps this many transitions")
-    p.add_argument("--estimator", default="", help="iswbc_xfit's estimator with options, e.g. "
-                   "conditional@marginal_power=0.5 (default: the callback's own)")
-    p.add_argument("--verbose", action="store_true", help="Lightning's own output for every run")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar over the runs (one line per finished run)")
-    p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process each (1: in this process)")
-    p.add_argument("--out", type=Path, required=True)
-    args = p.parse_args(argv)
-    for m in args.methods.split(","):
+    cli = CLI(__doc__)
+    cli.add(Config, skip=("extra",), axes={"env": "envs", "setting": "settings", "method": "methods", "seed": "seeds"},
+            defaults={"methods": ("bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc"), "seeds": (0, 1, 2, 3, 4)})
+    cli.add(GridOptions, defaults={"out": "runs/mujoco"})
+    args = cli.parse(argv)
+    base, opts = args.make(Config), args.make(GridOptions)
+    for m in args.axis("methods"):
         if m not in METHODS:
-            p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    for st in args.settings.split(","):
+            cli.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    for st in args.axis("settings"):
         if st not in SETTINGS:
-            p.error(f"unknown setting {st!r}; choose from {', '.join(SETTINGS)}")
-    if args.estimator:
+            cli.error(f"unknown setting {st!r}; choose from {', '.join(SETTINGS)}")
+    if base.estimator:
         from lightning_iswbc.estimators import make_estimator
 
         try:
-            make_estimator(args.estimator)
+            make_estimator(base.estimator)
         except (TypeError, ValueError) as err:
-            p.error(f"--estimator {args.estimator!r}: {err}")
-    (args.out / "runs").mkdir(parents=True, exist_ok=True)
+            cli.error(f"--estimator {base.estimator!r}: {err}")
+    out = Path(opts.out)
+    cli.save(out / "config.yaml", args)
     # Datasets live with the results unless the user points Minari elsewhere.
-    os.environ.setdefault("MINARI_DATASETS_PATH", str((args.out / "minari").absolute()))
-    base = Config(
-        steps=args.steps,
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes,
-        final_evals=args.final_evals,
-        subsample=args.subsample,
-        lr=args.lr,
-        gp_coef=args.gp_coef,
-        expert_dir=args.expert_dir,
-        replay_source=args.replay_source,
-        max_replay=args.max_replay,
-        estimator=args.estimator,
-    )
-    todo = []
-    for env in args.envs.split(","):
-        for setting in args.settings.split(","):
+    os.environ.setdefault("MINARI_DATASETS_PATH", str((out / "minari").absolute()))
+    cells = []
+    for env in args.axis("envs"):
+        for setting in args.axis("settings"):
             # Seed-major: a grid stopped half-way has every method on the first seeds.
-            for seed in (int(s) for s in args.seeds.split(",")):
-                for method in args.methods.split(","):
+            for seed in args.axis("seeds"):
+                for method in args.axis("methods"):
                     if (setting, method) in NOT_APPLICABLE:
                         continue
-                    cfg = replace(base, env=env, setting=setting, method=method, seed=seed)
-                    path = run_path(args.out, cfg)
-                    if not path.exists():
-                        todo.append(cfg)
-                        continue
-                    done = json.loads(path.read_text()).get("config", {})
-                    diff = [k for k, v in asdict(cfg).items() if k in done and k != "threads" and done[k] != v]
-                    if diff:
-                        p.error(f"{path} was run with other settings ({', '.join(f'{k}={done[k]!r}' for k in diff)}); "
-                                "use another --out for these arguments")  # fmt: skip
-    print(f"{len(todo)} runs to do ({args.jobs} at a time)", flush=True)
-    if todo:
-        from recipes.mujoco.experts import ensure_minari
-
-        with quiet_lightning(args.verbose):
-            for env in args.envs.split(","):  # once, before the workers race for it
-                ensure_minari(env, expert_dir=args.expert_dir)
-        failed = 0
-
-        def cell(c: Config) -> str:
-            return f"{c.env} {c.setting} {c.method} s{c.seed}"
-
-        with GridProgress([cell(c) for c in todo], enabled=not args.no_progress) as bar:
-
-            def show(c: Config, ok: bool, msg: str) -> None:
-                nonlocal failed
-                failed += not ok
-                bar.write(msg if ok else f"{cell(c)}: FAILED {msg}")
-
-            if args.jobs == 1:  # sequential: no worker processes to start (each costs an import of torch)
-                for c in todo:
-                    with bar.run(cell(c)):
-                        show(c, *_call(_worker, asdict(c), str(run_path(args.out, c)), args.verbose))
-            else:
-                ctx = mp.get_context("spawn")
-                with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
-                    jobs = [pool.apply_async(_worker, (asdict(c), str(run_path(args.out, c)), args.verbose)) for c in todo]
-                    for c, j in zip(todo, jobs):
-                        with bar.run(cell(c)):  # runs finish in about this order
-                            show(c, *_call(j.get))
-    print(report(args.out))
-    if todo and failed:
+                    c = replace(base, env=env, setting=setting, method=method, seed=seed)
+                    settings = {k: v for k, v in asdict(c).items() if k != "threads"}
+                    cells.append(Cell(run_name(c), f"{env} {setting} {method} s{seed}",
+                                      (c, False, opts.logger, str(out / "logs")), settings))  # fmt: skip
+    if pending(cells, out):
+        with quiet_lightning(opts.verbose):
+            for env in args.axis("envs"):  # once, before the workers race for it
+                ensure_minari(env, expert_dir=base.expert_dir)
+    results, failed = run_grid(cells, run, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose, line=_line)
+    print(report(out, results))
+    logs = describe(opts.logger, out / "logs")
+    if logs:
+        print(logs)
+    if failed:
         sys.exit(1)
+
+
+def _line(res: dict[str, Any]) -> str:
+    return f"return {res['return']:.0f} ({100 * res['normalized_score']:.0f}%), {res['train_steps_per_s']:.0f} steps/s"
 
 
 if __name__ == "__main__":

@@ -182,3 +182,5 @@ class EvalCallback(L.Callback):
             self.eval_seconds += time.perf_counter() - t0
             self.history.append((step, float(rets.mean()), rets.tolist()))
             pl_module.log("eval/return", float(rets.mean()), on_step=True, on_epoch=False, batch_size=1)
+            for logger in trainer.loggers:  # every evaluation, whatever the Trainer's logging interval
+                logger.log_metrics({"eval/return": float(rets.mean()), "eval/length": stats["length"]}, step=step)

@@ -12,17 +12,17 @@ Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
   ``DWBCCallback``.
 
-Run one by hand::
+Run one by hand (``--help`` lists every field of :class:`Config`; the run's JSON, its
+``config.yaml`` and its logs go to ``--out``, default ``runs/mujoco_train``)::
 
     python -m recipes.mujoco.train --env Hopper-v5 --setting noisy_expert --method iswbc --steps 20000
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,8 @@ from lightning_iswbc import (
     batch_collate,
     make_union,
 )
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.loggers import describe, finish, make_logger
 from recipes.mujoco.data import OfflineData, load_hdf5, load_minari, make_setting
 from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
@@ -78,6 +80,7 @@ class Config:
         estimator: ``iswbc_xfit`` only: the ratio estimator with its options, as
             ``make_estimator`` reads them (``conditional@marginal_power=0.5``); empty for the
             callback's default.
+        extra: more keyword arguments for the weighting callback (not on the command line).
     """
 
     env: str = "Hopper-v5"
@@ -180,17 +183,27 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
     return module, loader, callbacks
 
 
-def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
-    """Train and evaluate one configuration; returns the result row plus curves and weights."""
+def run_name(cfg: Config) -> str:
+    """``<env>_<setting>_<method>_s<seed>``: the run's result file and its logger's version."""
+    return f"{cfg.env}_{cfg.setting}_{cfg.method}_s{cfg.seed}"
+
+
+def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str | Path = "") -> dict[str, Any]:
+    """Train and evaluate one configuration; returns the result row plus curves and weights.
+
+    ``logger`` (``csv``, ``tensorboard``, ``wandb``, ``none``) receives the callbacks' metrics, the
+    policy's ``train/nll``, every ``eval/return`` and, at the end, the final scores and the weight
+    histogram, under ``log_dir/mujoco/<run_name>``."""
     torch.set_num_threads(cfg.threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     data = load_data(cfg)
     module, loader, callbacks = build(cfg, data)
     evaluator = EvalCallback(cfg.env, cfg.eval_every, cfg.eval_episodes)
+    log = make_logger(logger, log_dir, name="mujoco", version=run_name(cfg))
     trainer = L.Trainer(
         max_steps=cfg.steps,
         callbacks=[*callbacks, evaluator],
-        logger=False,
+        logger=log,
         enable_checkpointing=False,
         enable_progress_bar=progress,
         enable_model_summary=False,
@@ -234,21 +247,25 @@ def run(cfg: Config, progress: bool = False) -> dict[str, Any]:
             "corrupted": w[u.is_corrupted].tolist(),
         }
         out.update({k.replace("/", "_"): v for k, v in cb.weight_metrics().items()})
+    finish(log, {"final/return": final, "final/normalized_score": norm}, step=trainer.global_step,
+           weights=weighting[0].weights if weighting else None)  # fmt: skip
     return out
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in fields(Config):
-        if f.name != "extra":
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
-    p.add_argument("--out", type=Path, default=None, help="write the run's JSON here")
-    args = vars(p.parse_args())
-    out_path = args.pop("out")
-    res = run(Config(**args), progress=True)
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    cli = CLI(__doc__)
+    cli.add(Config, skip=("extra",))
+    cli.add(GridOptions, skip=("jobs", "progress", "verbose"), defaults={"out": "runs/mujoco_train"})
+    args = cli.parse(argv)
+    cfg, opts = args.make(Config), args.make(GridOptions)
+    out = Path(opts.out)
+    cli.save(out / "config.yaml", args)
+    res = run(cfg, progress=True, logger=opts.logger, log_dir=out / "logs")
+    (out / f"{run_name(cfg)}.json").write_text(json.dumps(res))
     print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "weights")}, indent=1))
-    if out_path:
-        out_path.write_text(json.dumps(res))
+    logs = describe(opts.logger, out / "logs")
+    print(f"written: {out / f'{run_name(cfg)}.json'}, {out / 'config.yaml'}" + (f"\n{logs}" if logs else ""))
+    return res
 
 
 if __name__ == "__main__":

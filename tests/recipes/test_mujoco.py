@@ -17,6 +17,7 @@ pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
 import lightning as L  # noqa: E402
+from recipe_checks import LOGGERS, assert_logged, assert_round_trip, needs  # noqa: E402
 
 from recipes.mujoco.data import (  # noqa: E402
     collect,
@@ -338,8 +339,38 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
     for noise in ("GPU available", "Tip", "LeafSpec", "eval_env"):  # one quiet view: a bar and a line per run
         assert noise not in res.stdout + res.stderr, noise
     assert "runs: 2/2" in res.stderr and "Hopper-v5 noisy_expert iswbc s0: return" in res.stdout + res.stderr
+    assert_logged(tmp_path / "out" / "logs", "csv", "mujoco", ["Hopper-v5_noisy_expert_bc_s0", "Hopper-v5_noisy_expert_iswbc_s0"],
+                  ["train/nll", "eval/return", "final/normalized_score"])  # fmt: skip
+    assert "seeds:\n- 0\nsteps: 200\n" in (tmp_path / "out" / "config.yaml").read_text()
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert again.returncode == 0 and "0 runs to do" in again.stdout
     other = [a if a != "200" else "300" for a in cmd]  # other --steps into the same --out: refused
     res = subprocess.run(other, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert res.returncode != 0 and "was run with other settings (steps=200)" in res.stderr
+
+
+@pytest.fixture(scope="module")
+def tiny_env(tmp_path_factory):
+    """Experts for the train command, and a Minari folder its runs share."""
+    pytest.importorskip("minari")
+    root = tmp_path_factory.mktemp("mujoco_cmd")
+    tiny_expert(root / "experts")
+    return root
+
+
+@pytest.mark.parametrize("logger", LOGGERS)
+def test_train_command_logs_and_its_config_round_trips(tiny_env, tmp_path, monkeypatch, logger):
+    needs(logger)
+    from recipes.mujoco.train import main
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tiny_env / "minari"))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    args = ["--method", "iswbc", "--steps", "20", "--eval-every", "10", "--eval-episodes", "1", "--final-evals", "1",
+            "--subsample", "2", "--batch-size", "32", "--expert-dir", str(tiny_env / "experts"), "--logger", logger]  # fmt: skip
+    res = main([*args, "--out", str(tmp_path / "a")])
+    name = "Hopper-v5_noisy_expert_iswbc_s0"
+    assert (tmp_path / "a" / f"{name}.json").exists() and res["steps"] == 20
+    assert_logged(tmp_path / "a" / "logs", logger, "mujoco", [name],
+                  ["train/nll", "eval/return", "weights/ess", "final/return"])  # fmt: skip
+    if logger == "csv":
+        assert_round_trip(main, tmp_path / "a", tmp_path / "b")
