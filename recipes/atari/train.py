@@ -14,6 +14,11 @@ Reads top to bottom: the config, the network, the LightningModule, the method ta
   policy's features (shared backbone), the action as the same random projection;
 - ``oracle`` (noisy expert only): NBCU on the clean buffers, the corrupted checkpoint left out.
 
+One run by hand (``--help`` lists every field of :class:`Config`; the run's JSON, its
+``config.yaml`` and its logs go to ``--out``, default ``runs/atari_train``)::
+
+    python -m recipes.atari.train --game MsPacman --data-dir runs/atari_data/MsPacman --setting noisy_expert --steps 2000
+
 Two suites share all of it (``Config.suite``):
 
 - ``ale``: ``ALE/<Game>-v5`` frames, stacks of 4 ``uint8 [4, 84, 84]`` (/255 on the device),
@@ -29,6 +34,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -47,6 +53,8 @@ from lightning_iswbc import (
 )
 from recipes.atari.envs import MAX_EPISODE_STEPS, evaluate
 from recipes.atari.replay import STACK, ReplayData, SplitBatchSampler, load_setting
+from recipes.common.grid import run_single
+from recipes.common.loggers import finish, make_logger
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_cnn", "demodice", "dwbc", "oracle")
 SUITES = ("ale", "minatar")
@@ -91,6 +99,7 @@ class Config:
     num_workers: int = 0
     """Loader worker processes; on a GPU, a few keep the stacking off the training loop's critical path."""
     progress_bar: bool = False
+    """Lightning's progress bar for this run."""
     extra: dict = field(default_factory=dict)
     """Extra keyword arguments for the DemoDICE / DWBC callbacks."""
 
@@ -282,8 +291,17 @@ def evaluate_policy(policy: nn.Module, cfg: Config) -> list[float]:
     return evaluate(policy, cfg.game, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=10_000 + cfg.seed)
 
 
-def run(cfg: Config) -> dict:
-    """Train one policy and evaluate it; returns the row of ``results.csv``."""
+def run_name(cfg: Config) -> str:
+    """``<game>_<setting>_<method>_s<seed>``: the run's result file and its logger's version."""
+    return f"{cfg.game}_{cfg.setting}_{cfg.method}_s{cfg.seed}"
+
+
+def run(cfg: Config, logger: str = "none", log_dir: str | Path = "") -> dict:
+    """Train one policy and evaluate it; returns the row of ``results.csv``.
+
+    ``logger`` (``csv``, ``tensorboard``, ``wandb``, ``none``) receives the callback's metrics, the
+    policy's ``train/nll``, the evaluation score and the weight histogram, under
+    ``log_dir/atari/<run_name>``."""
     if cfg.method not in METHODS:
         raise ValueError(f"`method` should be one of {METHODS}, got {cfg.method!r}")
     if cfg.suite not in SUITES:
@@ -297,8 +315,9 @@ def run(cfg: Config) -> dict:
     policy = AtariPolicy(n_act, lr=cfg.lr, l2=cfg.iswbc_l2 if cfg.method.startswith("iswbc") else 0.0, suite=cfg.suite,
                          in_channels=in_channels(data))  # fmt: skip
     cb = weighting_callback(cfg, data)
+    log = make_logger(logger, log_dir, name="atari", version=run_name(cfg))
     trainer = L.Trainer(
-        max_steps=cfg.steps, accelerator=cfg.accelerator, devices=1, logger=False, enable_checkpointing=False,
+        max_steps=cfg.steps, accelerator=cfg.accelerator, devices=1, logger=log, enable_checkpointing=False,
         enable_progress_bar=cfg.progress_bar, enable_model_summary=False, callbacks=[cb] if cb else [],
     )  # fmt: skip
     t0 = time.perf_counter()
@@ -317,4 +336,13 @@ def run(cfg: Config) -> dict:
                     "union_size": len(data.union)})  # fmt: skip
     if cb is not None and hasattr(cb, "weight_metrics"):
         row.update({k: round(v, 4) for k, v in cb.weight_metrics().items()})
+    finish(log, {"eval/score": row["score"]}, step=trainer.global_step, weights=getattr(cb, "weights", None))
     return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run_single(__doc__, Config, run, run_name, argv, out="runs/atari_train")
+
+
+if __name__ == "__main__":
+    main()

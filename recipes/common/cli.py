@@ -126,9 +126,10 @@ class Parsed:
         values = {f.field: self.namespace[f.key] for f in self._flags if f.cls is cls and not f.axis}
         return cls(**{**values, **overrides})
 
-    def axis(self, key: str) -> list[Any]:
-        """The values of a grid axis, e.g. ``axis("seeds") == [0, 1, 2]``."""
-        return list(self.namespace[key])
+    def axis(self, key: str, default: Sequence[Any] = ()) -> list[Any]:
+        """The values of a grid axis, e.g. ``axis("seeds") == [0, 1, 2]`` (``default`` where unset)."""
+        values = self.namespace[key]
+        return list(default if values is None else values)
 
 
 class _Formatter(DefaultHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -182,7 +183,7 @@ class CLI:
                 default = f.default_factory()
             else:
                 default = None
-            if is_axis and not isinstance(default, (list, tuple)):
+            if is_axis and default is not None and not isinstance(default, (list, tuple)):
                 default = (default,)
             if presets and not _is_bool(hint):
                 hint = hint | None

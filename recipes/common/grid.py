@@ -26,7 +26,7 @@ from typing import Any
 
 from recipes.common.progress import GridProgress, quiet_lightning
 
-__all__ = ["Cell", "MixedGridError", "load_runs", "run_grid"]
+__all__ = ["Cell", "MixedGridError", "load_runs", "run_grid", "run_single"]
 
 
 class MixedGridError(SystemExit):
@@ -149,3 +149,30 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
                             show(c, *_call(h.get))
     rows = [json.loads(p.read_text()) for c in cells if (p := _path(out, c)).exists()]
     return rows, failed
+
+
+def run_single(description: str | None, config: type, fn: Callable[..., dict[str, Any]], name: Callable[[Any], str],
+               argv: Sequence[str] | None = None, out: str = "runs/train", skip: Sequence[str] = ("extra",)
+               ) -> dict[str, Any]:  # fmt: skip
+    """The command of one run: flags from ``config``, then ``fn(cfg, logger=..., log_dir=<out>/logs)``.
+
+    Writes ``<out>/<name(cfg)>.json`` (the run's result) and ``<out>/config.yaml`` (rerun it with
+    ``--config``); prints the result's scalars. Lightning's progress bar stays: one long run.
+    """
+    from recipes.common.cli import CLI, GridOptions
+    from recipes.common.loggers import describe
+
+    cli = CLI(description)
+    cli.add(config, skip=skip)
+    cli.add(GridOptions, skip=("jobs", "progress", "verbose"), defaults={"out": out})
+    args = cli.parse(argv)
+    cfg, opts = args.make(config), args.make(GridOptions)
+    folder = Path(opts.out)
+    cli.save(folder / "config.yaml", args)
+    res = fn(cfg, logger=opts.logger, log_dir=folder / "logs")
+    path = folder / f"{name(cfg)}.json"
+    path.write_text(json.dumps(res, default=str))
+    print(json.dumps({k: v for k, v in res.items() if not isinstance(v, (list, dict))}, indent=1))
+    logs = describe(opts.logger, folder / "logs")
+    print(f"written: {path}, {folder / 'config.yaml'}" + (f"\n{logs}" if logs else ""))
+    return res

@@ -132,8 +132,10 @@ def group(rows: Iterable[dict[str, Any]], by: Sequence[str]) -> dict[tuple[Any, 
 
 def markdown(header: Sequence[str], body: Iterable[Sequence[Any]]) -> str:
     """A Markdown table."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in body])
+    def line(cells: Sequence[Any]) -> str:
+        return "|" + "|".join(f" {c} " if str(c) else " " for c in cells) + "|"
+
+    return "\n".join([line(header), "|" + "---|" * len(header), *(line(r) for r in body)])
 
 
 def summary(rows: Sequence[dict[str, Any]], by: Sequence[str], columns: Sequence[Stat | Column],

@@ -20,9 +20,9 @@ Run one by hand (``--help`` lists every field of :class:`Config`; the run's JSON
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +39,8 @@ from lightning_iswbc import (
     batch_collate,
     make_union,
 )
-from recipes.common.cli import CLI, GridOptions
-from recipes.common.loggers import describe, finish, make_logger
+from recipes.common.grid import run_single
+from recipes.common.loggers import finish, make_logger
 from recipes.mujoco.data import OfflineData, load_hdf5, load_minari, make_setting
 from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert
 from recipes.mujoco.policy import EvalCallback, PolicyModule
@@ -253,19 +253,7 @@ def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str 
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    cli = CLI(__doc__)
-    cli.add(Config, skip=("extra",))
-    cli.add(GridOptions, skip=("jobs", "progress", "verbose"), defaults={"out": "runs/mujoco_train"})
-    args = cli.parse(argv)
-    cfg, opts = args.make(Config), args.make(GridOptions)
-    out = Path(opts.out)
-    cli.save(out / "config.yaml", args)
-    res = run(cfg, progress=True, logger=opts.logger, log_dir=out / "logs")
-    (out / f"{run_name(cfg)}.json").write_text(json.dumps(res))
-    print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "weights")}, indent=1))
-    logs = describe(opts.logger, out / "logs")
-    print(f"written: {out / f'{run_name(cfg)}.json'}, {out / 'config.yaml'}" + (f"\n{logs}" if logs else ""))
-    return res
+    return run_single(__doc__, Config, partial(run, progress=True), run_name, argv, out="runs/mujoco_train")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from recipe_checks import LOGGERS, assert_logged, assert_round_trip, needs
 
 from lightning_iswbc import fetch_batch
 from recipes.atari.replay import (
@@ -196,7 +197,7 @@ def test_every_method_builds_its_callback(replay_dir):
     assert len(idx) == 5 * 2  # each 20-step slice holds its own start and the episode after step 9
 
 
-def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
+def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path, capsys):
     pytest.importorskip("ale_py")
     pytest.importorskip("cv2")
     game = tmp_path / "data" / "MsPacman"
@@ -220,16 +221,36 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path):
     table = (out / "results.md").read_text()
     assert "| noisy_expert | iswbc |" in table and "| | Expert | 1100 |" in table
     assert (out / "MsPacman_noisy_expert.png").exists()
-    # A second call finds every row done and trains nothing.
+    assert "runs: 4/4" in proc.stderr and "GPU available" not in proc.stdout + proc.stderr
+    assert_logged(out / "logs", "csv", "atari", ["MsPacman_noisy_expert_bc_s0"], ["eval/score"])
+    assert_logged(out / "logs", "csv", "atari", ["MsPacman_noisy_expert_iswbc_s0"], ["eval/score", "weights/ess"])
+    # A second call finds every run done and trains nothing.
     from recipes.atari import benchmark
 
-    mtime = os.path.getmtime(out / "results.csv")
+    mtime = os.path.getmtime(out / "runs" / "MsPacman_noisy_expert_bc_s0.json")
     benchmark.main(args)
-    assert os.path.getmtime(out / "results.csv") == mtime
-    # Resuming with another budget would mix scales in one table: refused, nothing written.
-    with pytest.raises(SystemExit, match="steps='2'.*steps='3'"):
+    assert "0 runs to do, 4 done already" in capsys.readouterr().out
+    assert os.path.getmtime(out / "runs" / "MsPacman_noisy_expert_bc_s0.json") == mtime
+    # Resuming with another budget would mix scales in one table: refused, nothing run.
+    with pytest.raises(SystemExit, match=r"steps=2\).*\(steps=3\)"):
         benchmark.main([*args, "--steps", "3"])
-    assert os.path.getmtime(out / "results.csv") == mtime
+    assert_round_trip(benchmark.main, out, tmp_path / "again")  # every run is found done there too
+
+
+@pytest.mark.parametrize("logger", LOGGERS)
+def test_train_command_logs_every_run(replay_dir, tmp_path, monkeypatch, logger):
+    pytest.importorskip("ale_py")
+    needs(logger)
+    from recipes.atari.train import main
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    out = tmp_path / "out"
+    row = main(["--data-dir", str(replay_dir), "--setting", "noisy_expert", "--method", "iswbc", "--steps", "2",
+                "--batch-size", "10", "--first", "20", "--eval-episodes", "1", "--eval-max-steps", "20",
+                "--logger", logger, "--out", str(out)])  # fmt: skip
+    assert row["steps"] == 2 and (out / "MsPacman_noisy_expert_iswbc_s0.json").exists()
+    assert "first: 20" in (out / "config.yaml").read_text()
+    assert_logged(out / "logs", logger, "atari", ["MsPacman_noisy_expert_iswbc_s0"], ["eval/score", "weights/ess"])
 
 
 def test_generate_writes_replay_checkpoints_and_resumes(tmp_path):

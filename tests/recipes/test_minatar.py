@@ -155,10 +155,10 @@ def test_benchmark_on_a_tiny_dqn_run_trains_and_scores_every_method(tmp_path, ca
     assert f"| ckpt 2 | expert | 240 | {scores['ckpt2']['mean']:.2f} (2) |" in table
     assert (out / "breakout_noisy_expert.png").exists()
     # Resumes: a second call trains nothing; other checkpoints are refused.
-    mtime = os.path.getmtime(out / "results.csv")
+    mtime = os.path.getmtime(out / "runs" / "breakout_noisy_expert_bc_s0.json")
     benchmark.main(args)
-    assert os.path.getmtime(out / "results.csv") == mtime
-    with pytest.raises(SystemExit, match="checkpoints"):
+    assert os.path.getmtime(out / "runs" / "breakout_noisy_expert_bc_s0.json") == mtime
+    with pytest.raises(SystemExit, match=r"other settings \(noisy_ckpt=1\) than this grid's \(noisy_ckpt=0\)"):
         benchmark.main([*args, "--noisy-ckpt", "0"])
 
 
