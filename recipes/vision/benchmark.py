@@ -8,25 +8,28 @@ paper's protocol: pretrained ResNet-18 features at 224×224, the 10 classes, an 
 per domain with a fixed seed, 100 epochs for discriminator and classifier. Without it the
 same path runs on the **stand-in** (digits in six styles, a randomly initialised ResNet-18,
 a CPU-sized budget), and says so. Writes into ``--out``: ``results.csv`` (one row per run;
-rows already there are skipped, so a rerun resumes), ``results.md``, ``weight_histograms.png``
-and ``weights/<trusted>_seed<k>.npz``; features are cached in ``--cache-dir``.
+``runs/*.json`` one per finished run, so a rerun resumes; one made with other settings stops
+it), ``results.md``, ``weight_histograms.png``, ``weights/<trusted>_seed<k>.npz``, ``config.yaml``
+(rerun with ``--config``) and ``logs/`` (``--logger``); features are cached in ``--cache-dir``.
+``--help`` lists every flag.
 """
 
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
-import warnings
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.grid import Cell, run_grid
+from recipes.common.progress import quiet_lightning
+from recipes.common.results import write_csv, write_markdown
 from recipes.vision.data import DOMAINNET_DOMAINS, PAPER_CLASSES, digits_domains, domainnet, is_domainnet, split_by_group
 from recipes.vision.features import BackboneSpec, extract_features
-from recipes.vision.report import accuracy_table, append_row, mean_weight_table, paper_table, plot_weight_histograms, read_rows
+from recipes.vision.report import accuracy_table, mean_weight_table, paper_table, plot_weight_histograms
 from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
 
 STANDIN_BANNER = ("*** STAND-IN: no DomainNet under --data-root, running on scikit-learn digits drawn in six styles "
@@ -49,6 +52,7 @@ class Config:
         cache_dir: feature cache (default: ``<out>/feature_cache``).
         standin_image_size: side of the stand-in's rendered digits.
         standin_per_domain: digits per stand-in domain (default: all, about 300).
+        quick: tiny: 2 trusted domains, 40 digits a domain, 2 epochs, 16px (a smoke test).
     """
 
     data_root: Path | None
@@ -62,6 +66,7 @@ class Config:
     cache_dir: Path | None = None
     standin_image_size: int = 32
     standin_per_domain: int | None = None
+    quick: bool = False
 
 
 STANDIN_BACKBONE = BackboneSpec(name="resnet18", pretrained=False, image_size=64)
@@ -93,8 +98,21 @@ def load(cfg: Config) -> tuple[str, object, np.ndarray, list[str]]:
     return name, images, split_by_group(images.groups, 0.2, cfg.split_seed), domains
 
 
-def main(cfg: Config) -> str:
+def run_cell(method: str, part: dict, num_classes: int, train: TrainConfig, seed: int, row: dict, weights: str,
+             sources: np.ndarray, logger: str, log_dir: str) -> dict:  # fmt: skip
+    """One (trusted domain, method, seed): train, save ISW-BC's weights to ``weights``, return the row."""
+    r = run_method(method, part["e"], part["s"], part["t"], num_classes, train, seed, logger=logger, log_dir=log_dir,
+                   log_version=f"{row['trusted']}_{method}_s{seed}")  # fmt: skip
+    if r.weights is not None and method.startswith("iswbc"):
+        np.savez(weights, weights=r.weights.numpy(), sources=sources)
+    metric = {k.replace("/", "_"): round(r.metrics.get(k, float("nan")), 4)
+              for k in ("weights/ess", "weights/mean_supplementary", "disc/acc_expert")}  # fmt: skip
+    return {**row, "accuracy": round(r.accuracy, 4), **metric, "seconds": round(r.seconds, 1)}
+
+
+def main(cfg: Config, opts: GridOptions | None = None) -> str:
     """Run every missing (trusted domain, method, seed) and write the outputs; returns the Markdown."""
+    opts = opts or GridOptions(out=str(cfg.out), logger="none")
     cfg.out.mkdir(parents=True, exist_ok=True)
     cfg = replace(cfg, methods=drop_unavailable(cfg.methods))
     name, images, is_test, domains = load(cfg)
@@ -105,36 +123,32 @@ def main(cfg: Config) -> str:
     feats = extract_features(images, cfg.backbone, cfg.cache_dir or cfg.out / "feature_cache", progress=True)
     labels = torch.as_tensor(images.labels)
     groups = np.asarray(images.groups)
-    csv_path = cfg.out / "results.csv"
-    done = {(r["dataset"], r["trusted"], r["method"], r["seed"]) for r in read_rows(csv_path)}
     (cfg.out / "weights").mkdir(exist_ok=True)
+    train = replace(cfg.train, progress=opts.verbose)
+    cells = []
     for trusted in targets:
         e, s, t = ((groups == trusted) & ~is_test), ((groups != trusted) & ~is_test), ((groups == trusted) & is_test)
         part = {k: {"features": feats[m], "label": labels[m]} for k, m in (("e", e), ("s", s), ("t", t))}
         sources = np.concatenate([np.full(e.sum(), "trusted"), groups[s]])
         for method in cfg.methods:
             for seed in cfg.seeds:
-                if (name, trusted, method, str(seed)) in done:
-                    continue
-                r = run_method(method, part["e"], part["s"], part["t"], len(images.classes), cfg.train, seed)
-                if r.weights is not None and method.startswith("iswbc"):
-                    suffix = "" if method == "iswbc" else f"_{method}"
-                    np.savez(cfg.out / "weights" / f"{trusted}_seed{seed}{suffix}.npz", weights=r.weights.numpy(),
-                             sources=sources)
                 row = {"dataset": name, "trusted": trusted, "method": method, "seed": seed,
-                       "accuracy": f"{r.accuracy:.4f}", "n_trusted": int(e.sum()), "n_supplementary": int(s.sum()),
-                       "n_test": int(t.sum()), "weights_ess": f"{r.metrics.get('weights/ess', float('nan')):.4f}",
-                       "weights_mean_supplementary": f"{r.metrics.get('weights/mean_supplementary', float('nan')):.4f}",
-                       "disc_acc_expert": f"{r.metrics.get('disc/acc_expert', float('nan')):.4f}",
-                       "seconds": f"{r.seconds:.1f}"}
-                append_row(csv_path, row)
-                print(f"{trusted:>10} {method:>6} seed {seed}: accuracy {100 * r.accuracy:.2f}% ({r.seconds:.0f}s)",
-                      flush=True)
-    return write_report(cfg, name, targets, domains)
+                       "n_trusted": int(e.sum()), "n_supplementary": int(s.sum()), "n_test": int(t.sum())}  # fmt: skip
+                suffix = "" if method == "iswbc" else f"_{method}"
+                weights = str(cfg.out / "weights" / f"{trusted}_seed{seed}{suffix}.npz")
+                how = {k: v for k, v in asdict(train).items() if k not in ("progress", "accelerator")}
+                settings = {**row, "split_seed": cfg.split_seed, "backbone": asdict(cfg.backbone), "train": how}
+                cells.append(Cell(f"{name}_{trusted}_{method}_s{seed}", f"{trusted} {method} seed {seed}",
+                                  (method, part, len(images.classes), train, seed, row, weights, sources, opts.logger,
+                                   str(cfg.out / "logs")), settings))  # fmt: skip
+    with quiet_lightning(opts.verbose):
+        rows, _ = run_grid(cells, run_cell, cfg.out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
+                           line=lambda r: f"accuracy {100 * r['accuracy']:.2f}% ({r['seconds']:.0f}s)")  # fmt: skip
+    write_csv(cfg.out / "results.csv", rows)
+    return write_report(cfg, name, targets, domains, rows)
 
 
-def write_report(cfg: Config, name: str, targets: list[str], domains: list[str]) -> str:
-    rows = [r for r in read_rows(cfg.out / "results.csv") if r["dataset"] == name]
+def write_report(cfg: Config, name: str, targets: list[str], domains: list[str], rows: list[dict]) -> str:
     methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     text = [f"# Table 4 grid on `{name}`", ""]
     if name != "domainnet":
@@ -159,57 +173,40 @@ def write_report(cfg: Config, name: str, targets: list[str], domains: list[str])
         plot_weight_histograms(hist, cfg.out / "weight_histograms.png",
                                f"ISW-BC weights per source domain ({name}, seed {cfg.seeds[0]})")
     md = "\n".join(text)
-    (cfg.out / "results.md").write_text(md)
+    write_markdown(cfg.out / "results.md", md)
     return md
 
 
-def parse_args(argv: list[str] | None = None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data-root", default=None, help="DomainNet root; absent or empty: the stand-in")
-    p.add_argument("--out", type=Path, default=Path("runs/vision"))
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--methods", default="bc,nbcu,dwbc,iswbc")
-    p.add_argument("--domains", default=None, help="comma-separated trusted domains (default: all)")
-    p.add_argument("--backbone", default=None, help="torchvision name or timm:<name> (default: resnet18)")
-    p.add_argument("--no-pretrained", action="store_true", help="random-init backbone (offline)")
-    p.add_argument("--image-size", type=int, default=None)
-    p.add_argument("--epochs", type=int, default=None, help="classifier epochs (DomainNet default 100)")
-    p.add_argument("--disc-epochs", type=int, default=None, help="discriminator epochs (DomainNet default 100)")
-    p.add_argument("--clip-max", type=float, default=10.0)
-    p.add_argument("--disc-input", choices=("features", "classifier"), default="features",
-                   help="ISW-BC discriminator input: the frozen features (paper) or the classifier's hidden layer")
-    p.add_argument("--clip-min", type=float, default=None, help="0.9 reproduces the published clip slip")
-    p.add_argument("--match-steps", action="store_true",
-                   help="train BC for as many SGD steps as the union methods (not the paper's protocol)")
-    p.add_argument("--cache-dir", type=Path, default=None)
-    p.add_argument("--progress", action="store_true", help="Lightning progress bars")
-    p.add_argument("--quick", action="store_true",
-                   help="tiny: 2 trusted domains, 40 digits a domain, 2 epochs, 16px (a smoke test)")
-    a = p.parse_args(argv)
-    data_root = Path(a.data_root) if a.data_root and a.data_root.strip() else None
+def parse_args(argv: list[str] | None = None) -> tuple[Config, GridOptions]:
+    """The command line: the grid (:class:`Config`), the learners (``TrainConfig``) and the backbone
+    (``BackboneSpec``) flags, unset ones from DomainNet's defaults or the stand-in's."""
+    cli = CLI(__doc__)
+    cli.add(Config, skip=("out", "backbone", "train"), defaults={"data_root": None})
+    cli.add(TrainConfig, presets=True, skip=("progress",))
+    cli.add(BackboneSpec, presets=True, rename={"name": "backbone"})
+    cli.add(GridOptions, defaults={"out": "runs/vision"})
+    args = cli.parse(argv)
+    opts = args.make(GridOptions)
+    cfg = args.make(Config, out=Path(opts.out))
+    # ``--data-root ""`` (the README's stand-in command) arrives as Path("."): the stand-in too.
+    data_root = None if cfg.data_root is None or str(cfg.data_root).strip() in ("", ".") else cfg.data_root
     real = is_domainnet(data_root)
     backbone = BackboneSpec() if real else STANDIN_BACKBONE
     train = TrainConfig() if real else STANDIN_TRAIN
-    cfg = Config(data_root=data_root, out=a.out, seeds=tuple(int(s) for s in a.seeds.split(",")),
-                 methods=tuple(a.methods.split(",")), domains=tuple(a.domains.split(",")) if a.domains else None,
-                 cache_dir=a.cache_dir)
-    if a.quick:
+    if cfg.quick:
         backbone, train = replace(backbone, image_size=16), replace(train, epochs=2, disc_epochs=1)
         cfg = replace(cfg, domains=cfg.domains or (("clipart", "real") if real else ("plain", "inverted")),
                       standin_image_size=8, standin_per_domain=40)
-    backbone = replace(backbone, name=a.backbone or backbone.name, pretrained=backbone.pretrained and not a.no_pretrained,
-                       image_size=a.image_size or backbone.image_size)
-    train = replace(train, epochs=a.epochs or train.epochs, disc_epochs=a.disc_epochs or train.disc_epochs,
-                    clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress,
-                    disc_input=a.disc_input,
-                    match_steps=a.match_steps)
+    backbone = replace(backbone, **{k: v for k, v in args.given(BackboneSpec).items() if k != "pretrained"},
+                       pretrained=backbone.pretrained and args.given(BackboneSpec).get("pretrained", True))  # fmt: skip
+    train = replace(train, **args.given(TrainConfig))
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
-        p.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")
-    return replace(cfg, backbone=backbone, train=train)
+        cli.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")
+    cfg = replace(cfg, data_root=None if data_root is None else Path(data_root), backbone=backbone, train=train)
+    cli.save(cfg.out / "config.yaml", args, cfg, train, backbone)
+    return cfg, opts
 
 
 if __name__ == "__main__":
-    warnings.filterwarnings("ignore", ".*does not have many workers.*")
-    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
-    print(main(parse_args()))
+    print(main(*parse_args()))

@@ -23,20 +23,21 @@ supplementary images with their given label and the prediction
 
 from __future__ import annotations
 
-import argparse
-import logging
-import warnings
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.grid import Cell, run_grid
+from recipes.common.progress import quiet_lightning
+from recipes.common.results import Stat, summary, write_csv
 from recipes.common.suspects import write_suspects
 from recipes.vision.benchmark import STANDIN_BACKBONE, STANDIN_TRAIN
 from recipes.vision.data import ImageSet, digits_domains, hf_image_dataset, image_folder
 from recipes.vision.features import BackboneSpec, extract_features
-from recipes.vision.report import METHOD_NAMES, append_row, markdown, plot_weight_histograms, read_rows
+from recipes.vision.report import METHOD_NAMES, plot_weight_histograms
 from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
 
 
@@ -121,8 +122,23 @@ def make_split(cfg: Config, images: ImageSet) -> tuple[np.ndarray, np.ndarray, n
     return is_test, is_trusted, labels, flip
 
 
-def main(cfg: Config) -> str:
+def run_cell(method: str, part: dict, num_classes: int, train: TrainConfig, seed: int, corrupted: torch.Tensor | None,
+             row: dict, out: str, logger: str) -> dict:  # fmt: skip
+    """One (method, seed): train, keep the weights and predictions under ``out/weights``, return the row."""
+    r = run_method(method, part["e"], part["s"], part["t"], num_classes, train, seed, corrupted, logger=logger,
+                   log_dir=Path(out) / "logs", log_name="noisy_labels")  # fmt: skip
+    if r.weights is not None:
+        np.save(Path(out) / "weights" / f"{method}_seed{seed}.npy", r.weights.numpy())
+    if r.predictions is not None:
+        np.save(Path(out) / "weights" / f"{method}_seed{seed}_prediction.npy", r.predictions.numpy())
+    metrics = {k.replace("/", "_"): round(r.metrics.get(k, float("nan")), 4)
+               for k in ("weights/ess", "weights/mean_clean", "weights/mean_corrupted", "weights/auc_clean_vs_corrupted")}
+    return {**row, "accuracy": round(r.accuracy, 4), "seconds": round(r.seconds, 1), **metrics}
+
+
+def main(cfg: Config, opts: GridOptions | None = None) -> str:
     """Run every missing (method, seed), then write the table, plots and ``weights.csv``."""
+    opts = opts or GridOptions(out=str(cfg.out), logger="none")
     cfg.out.mkdir(parents=True, exist_ok=True)
     cfg = replace(cfg, methods=drop_unavailable(cfg.methods))
     name, images = load_images(cfg)
@@ -133,46 +149,34 @@ def main(cfg: Config) -> str:
     part = {k: {"features": feats[m], "label": y[m]} for k, m in (("e", is_trusted), ("s", supp), ("t", is_test))}
     known = cfg.noise_rate > 0
     corrupted = torch.as_tensor(is_noisy[supp]) if known else None
-    csv_path = cfg.out / "results.csv"
-    done = {(r["dataset"], r["method"], r["seed"]) for r in read_rows(csv_path)}
     (cfg.out / "weights").mkdir(exist_ok=True)
-    for method in cfg.methods:
-        for seed in cfg.seeds:
-            if (name, method, str(seed)) in done:
-                continue
-            r = run_method(method, part["e"], part["s"], part["t"], len(images.classes), cfg.train, seed, corrupted)
-            if r.weights is not None:
-                np.save(cfg.out / "weights" / f"{method}_seed{seed}.npy", r.weights.numpy())
-            if r.predictions is not None:
-                np.save(cfg.out / "weights" / f"{method}_seed{seed}_prediction.npy", r.predictions.numpy())
-            row = {"dataset": name, "method": method, "seed": seed, "accuracy": f"{r.accuracy:.4f}",
-                   "n_trusted": int(is_trusted.sum()), "n_supplementary": int(supp.sum()), "n_test": int(is_test.sum()),
-                   "noise_rate": cfg.noise_rate, "seconds": f"{r.seconds:.1f}",
-                   **{k.replace("/", "_"): f"{r.metrics.get(k, float('nan')):.4f}"
-                      for k in ("weights/ess", "weights/mean_clean", "weights/mean_corrupted",
-                                "weights/auc_clean_vs_corrupted")}}
-            append_row(csv_path, row)
-            print(f"{method:>6} seed {seed}: accuracy {100 * r.accuracy:.2f}% ({r.seconds:.0f}s)", flush=True)
-    return write_report(cfg, name, images, is_trusted, supp, labels, is_noisy, known)
+    train = replace(cfg.train, progress=opts.verbose)
+    row = {"dataset": name, "n_trusted": int(is_trusted.sum()), "n_supplementary": int(supp.sum()),
+           "n_test": int(is_test.sum()), "noise_rate": cfg.noise_rate}  # fmt: skip
+    how = {"data_seed": cfg.data_seed, "backbone": asdict(cfg.backbone),
+           "train": {k: v for k, v in asdict(train).items() if k not in ("progress", "accelerator")}}  # fmt: skip
+    cells = [Cell(f"{name}_{m}_s{seed}", f"{m} seed {seed}", (m, part, len(images.classes), train, seed, corrupted,
+                  {**row, "method": m, "seed": seed}, str(cfg.out), opts.logger), {**row, "method": m, "seed": seed, **how})
+             for m in cfg.methods for seed in cfg.seeds]  # fmt: skip
+    with quiet_lightning(opts.verbose):
+        rows, _ = run_grid(cells, run_cell, cfg.out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
+                           line=lambda r: f"accuracy {100 * r['accuracy']:.2f}% ({r['seconds']:.0f}s)")  # fmt: skip
+    write_csv(cfg.out / "results.csv", rows)
+    return write_report(cfg, name, images, is_trusted, supp, labels, is_noisy, known, rows)
 
 
 def write_report(cfg: Config, name: str, images: ImageSet, is_trusted: np.ndarray, supp: np.ndarray,
-                 labels: np.ndarray, is_noisy: np.ndarray, known: bool) -> str:
-    rows = [r for r in read_rows(cfg.out / "results.csv") if r["dataset"] == name]
-    body = []
-    for m in [m for m in METHODS if any(r["method"] == m for r in rows)]:
-        mine = [r for r in rows if r["method"] == m]
-        acc = [100 * float(r["accuracy"]) for r in mine]
-        cells = [METHOD_NAMES[m], f"{np.mean(acc):.2f} ± {np.std(acc):.2f} (n={len(acc)})"]
-        for key in ("weights_mean_clean", "weights_mean_corrupted", "weights_auc_clean_vs_corrupted"):
-            v = [float(r[key]) for r in mine if r.get(key) not in (None, "", "nan")]
-            cells.append(f"{np.mean(v):.3g}" if v else "–")
-        body.append(cells)
+                 labels: np.ndarray, is_noisy: np.ndarray, known: bool, rows: list[dict]) -> str:
+    columns = [Stat("test accuracy", "accuracy", digits=2, scale=100, count=True),
+               Stat("w clean", "weights_mean_clean", mean=".3g"), Stat("w noisy", "weights_mean_corrupted", mean=".3g"),
+               Stat("AUC clean vs noisy", "weights_auc_clean_vs_corrupted", mean=".3g")]  # fmt: skip
+    table = summary([{**r, "method": METHOD_NAMES[r["method"]]} for r in rows], by=("method",), columns=columns,
+                    order=lambda k: [METHOD_NAMES[m] for m in METHODS].index(k[0]))  # fmt: skip
     text = [f"# Noisy labels on `{name}`", "",
             f"{int(is_trusted.sum())} trusted, {int(supp.sum())} supplementary (noise rate {cfg.noise_rate}), "
             f"test accuracy (%) mean ± std over seeds; weight columns: mean weight on clean / noisy supplementary "
             f"samples and the AUC of weight for clean vs noisy (known noise only).", "",
-            markdown(["method", "test accuracy", "w clean", "w noisy", "AUC clean vs noisy"], body), ""]
+            table, ""]
     union_idx = np.concatenate([np.flatnonzero(is_trusted), np.flatnonzero(supp)])
     runs = [np.load(f) for s in cfg.seeds if (f := cfg.out / "weights" / f"iswbc_seed{s}.npy").is_file()]
     if runs:
@@ -214,56 +218,34 @@ def _thumbnail(images: ImageSet, i: int, size: int = 128) -> np.ndarray:
     return np.asarray(im)
 
 
-def parse_args(argv: list[str] | None = None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--image-folder", type=Path, default=None)
-    src.add_argument("--hf-dataset", default=None, help="a datasets name, or a save_to_disk folder")
-    p.add_argument("--hf-split", default="train")
-    p.add_argument("--image-column", default=None)
-    p.add_argument("--label-column", default=None)
-    p.add_argument("--trusted-list", type=Path, default=None, help="file of trusted image ids, one per line")
-    p.add_argument("--trusted-fraction", type=float, default=0.1)
-    p.add_argument("--noise-rate", type=float, default=None, help="injected label noise (default: 0.4 on the "
-                   "stand-in, 0 on your data)")
-    p.add_argument("--test-fraction", type=float, default=0.2)
-    p.add_argument("--out", type=Path, default=Path("runs/noisy_labels"))
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--methods", default="bc,nbcu,iswbc")
-    p.add_argument("--backbone", default=None, help="torchvision name or timm:<name> (default: resnet18)")
-    p.add_argument("--no-pretrained", action="store_true")
-    p.add_argument("--image-size", type=int, default=None)
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--disc-epochs", type=int, default=None)
-    p.add_argument("--clip-max", type=float, default=10.0)
-    p.add_argument("--disc-input", choices=("features", "classifier"), default="classifier",
-                   help="ISW-BC discriminator input: the classifier's hidden layer, re-fitted every 10 epochs "
-                        "(default: it can tell whether a label fits its image) or the frozen features")
-    p.add_argument("--clip-min", type=float, default=None)
-    p.add_argument("--cache-dir", type=Path, default=None)
-    p.add_argument("--progress", action="store_true")
-    a = p.parse_args(argv)
-    standin = a.image_folder is None and a.hf_dataset is None
+def parse_args(argv: list[str] | None = None) -> tuple[Config, GridOptions]:
+    """The command line: the data and runs (:class:`Config`), the learners (``TrainConfig``) and
+    the backbone (``BackboneSpec``), unset ones from the defaults for your data or the stand-in's."""
+    cli = CLI(__doc__)
+    cli.add(Config, skip=("out", "backbone", "train"), defaults={"noise_rate": None},
+            helps={"noise_rate": "Default: 0.4 on the stand-in, 0 on your data."})  # fmt: skip
+    cli.add(TrainConfig, presets=True, skip=("progress",), helps={"disc_input": "Default here: classifier."})
+    cli.add(BackboneSpec, presets=True, rename={"name": "backbone"})
+    cli.add(GridOptions, defaults={"out": "runs/noisy_labels"})
+    args = cli.parse(argv)
+    opts = args.make(GridOptions)
+    cfg = args.make(Config, out=Path(opts.out))
+    if cfg.image_folder is not None and cfg.hf_dataset is not None:
+        cli.error("give --image-folder or --hf-dataset, not both")
+    standin = cfg.image_folder is None and cfg.hf_dataset is None
+    given = args.given(BackboneSpec)
     backbone = STANDIN_BACKBONE if standin else BackboneSpec()
-    backbone = replace(backbone, name=a.backbone or backbone.name, pretrained=backbone.pretrained and not a.no_pretrained,
-                       image_size=a.image_size or backbone.image_size)
-    train = STANDIN_TRAIN if standin else TrainConfig()
-    train = replace(train, epochs=a.epochs or train.epochs, disc_epochs=a.disc_epochs or train.disc_epochs,
-                    clip_max=a.clip_max, clip_min=a.clip_min, progress=a.progress,
-                    disc_input=a.disc_input)
-    methods = tuple(a.methods.split(","))
-    bad = [m for m in methods if m not in METHODS]
+    backbone = replace(backbone, **{k: v for k, v in given.items() if k != "pretrained"},
+                       pretrained=backbone.pretrained and given.get("pretrained", True))  # fmt: skip
+    train = replace(STANDIN_TRAIN if standin else TrainConfig(), **{"disc_input": "classifier", **args.given(TrainConfig)})
+    bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
-        p.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")
-    noise = a.noise_rate if a.noise_rate is not None else (0.4 if standin else 0.0)
-    return Config(out=a.out, image_folder=a.image_folder, hf_dataset=a.hf_dataset, hf_split=a.hf_split,
-                  image_column=a.image_column, label_column=a.label_column, trusted_list=a.trusted_list,
-                  trusted_fraction=a.trusted_fraction, noise_rate=noise, test_fraction=a.test_fraction,
-                  seeds=tuple(int(s) for s in a.seeds.split(",")), methods=methods, backbone=backbone, train=train,
-                  cache_dir=a.cache_dir)
+        cli.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")
+    noise = cfg.noise_rate if cfg.noise_rate is not None else (0.4 if standin else 0.0)
+    cfg = replace(cfg, noise_rate=noise, backbone=backbone, train=train)
+    cli.save(cfg.out / "config.yaml", args, cfg, train, backbone)
+    return cfg, opts
 
 
 if __name__ == "__main__":
-    warnings.filterwarnings("ignore", ".*does not have many workers.*")
-    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
-    print(main(parse_args()))
+    print(main(*parse_args()))

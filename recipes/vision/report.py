@@ -1,13 +1,14 @@
-"""Outputs shared by the two vision commands: resumable ``results.csv``, Markdown tables
-(mean ± std over seeds), and weight histograms per source."""
+"""Outputs shared by the two vision commands: the accuracy and weight tables (written with
+:mod:`recipes.common.results`), the paper's Table 4, and weight histograms per source."""
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from recipes.common.results import Stat, markdown, pivot
 
 PAPER_TABLE4 = {
     "bc": (89.31, 55.80, 90.14, 85.61, 96.19, 87.58, 84.10),
@@ -21,46 +22,17 @@ quickdraw, real, sketch) and the average; its ± values are all <= 0.09."""
 METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc": "ISW-BC", "iswbc_xfit": "ISW-BC, default estimator"}
 
 
-def read_rows(path: Path) -> list[dict[str, str]]:
-    """Rows of an existing ``results.csv`` (empty list when there is none)."""
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def append_row(path: Path, row: dict[str, object]) -> None:
-    """Append one run; the header is written with the first row. Each run is one line,
-    flushed at once, so an interrupted benchmark resumes where it stopped."""
-    new = not path.is_file()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
-def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
-
-
-def accuracy_table(rows: list[dict[str, str]], columns: Sequence[str], methods: Sequence[str],
-                   column_key: str = "trusted") -> str:
+def accuracy_table(rows: list[dict], columns: Sequence[str], methods: Sequence[str], column_key: str = "trusted") -> str:
     """Methods × columns of test accuracy (%), mean ± std over seeds, and the average of the means."""
-    body = []
-    for m in methods:
-        cells, means = [METHOD_NAMES.get(m, m)], []
-        for c in columns:
-            acc = [100 * float(r["accuracy"]) for r in rows if r["method"] == m and r[column_key] == c]
-            if acc:
-                means.append(float(np.mean(acc)))
-                cells.append(f"{np.mean(acc):.2f} ± {np.std(acc):.2f} (n={len(acc)})")
-            else:
-                cells.append("–")
-        cells.append(f"{np.mean(means):.2f}" if len(means) == len(columns) else "–")
-        body.append(cells)
-    return markdown(["method", *columns, "Avg"], body)
+
+    def avg(key: tuple, cells: dict) -> str:
+        means = [100 * np.mean([float(r["accuracy"]) for r in cells[c]]) for c in columns if cells[c]]
+        return f"{np.mean(means):.2f}" if len(means) == len(columns) else "–"
+
+    named = [{**r, "method": METHOD_NAMES.get(r["method"], r["method"])} for r in rows if r["method"] in methods]
+    order = [METHOD_NAMES.get(m, m) for m in methods]
+    return pivot(named, by=("method",), across=column_key, stat=Stat("accuracy", "accuracy", digits=2, scale=100, count=True),
+                 columns=columns, extra=[("Avg", avg)], order=lambda k: order.index(k[0]))  # fmt: skip
 
 
 def paper_table() -> str:

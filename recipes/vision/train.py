@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import lightning.pytorch as pl
 import torch
@@ -28,6 +29,7 @@ from lightning_iswbc import (
     make_union,
     weighted_mean,
 )
+from recipes.common.loggers import finish, make_logger
 
 METHODS = ("bc", "nbcu", "dwbc", "iswbc", "iswbc_xfit")
 """Methods of the tables, in the paper's row order (DemoDICE has no classification form)."""
@@ -207,7 +209,8 @@ def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_class
 
 def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, Tensor],
                test: dict[str, Tensor], num_classes: int, cfg: TrainConfig, seed: int,
-               is_corrupted: Tensor | None = None) -> RunResult:
+               is_corrupted: Tensor | None = None, logger: str = "none", log_dir: str | Path = "",
+               log_name: str = "vision", log_version: str = "") -> RunResult:
     """Train one classifier and return its test accuracy (and the weights, if any).
 
     Args:
@@ -219,6 +222,8 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
         cfg: settings.
         seed: seeds the classifier, the data order and the discriminator.
         is_corrupted: optional flags over the supplementary samples (weight diagnostics only).
+        logger: ``csv``, ``tensorboard``, ``wandb`` or ``none``: the callback's metrics, ``train/loss``,
+            ``test/accuracy`` and the weight histogram, under ``log_dir/log_name/log_version``.
     """
     if method not in METHODS:
         raise ValueError(f"`method` should be one of {list(METHODS)}, got {method!r}")
@@ -239,7 +244,8 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
     loader = DataLoader(data, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
                         generator=torch.Generator().manual_seed(seed))
     model = FeatureClassifier(expert["features"].shape[1], num_classes, cfg)
-    trainer = pl.Trainer(max_epochs=cfg.epochs, accelerator=cfg.accelerator, devices=1, logger=False,
+    log = make_logger(logger, log_dir, name=log_name, version=log_version or f"{method}_s{seed}")
+    trainer = pl.Trainer(max_epochs=cfg.epochs, accelerator=cfg.accelerator, devices=1, logger=log,
                          enable_checkpointing=False, enable_model_summary=False,
                          enable_progress_bar=cfg.progress, callbacks=callbacks)
     trainer.fit(model, loader)
@@ -255,4 +261,5 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
         metrics = {**cb.weight_metrics(), **disc}
         with torch.no_grad():
             union_pred = model(torch.cat([expert["features"], supplementary["features"]])).argmax(1)
+    finish(log, {"test/accuracy": acc}, step=trainer.global_step, weights=weights)
     return RunResult(acc, weights, metrics, time.perf_counter() - start, union_pred)

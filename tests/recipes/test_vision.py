@@ -17,6 +17,7 @@ pytest.importorskip("torchvision")
 pytest.importorskip("PIL")
 pytest.importorskip("sklearn")
 from PIL import Image  # noqa: E402
+from recipe_checks import LOGGERS, assert_logged, assert_round_trip, needs  # noqa: E402
 
 from recipes.vision import features as features_mod  # noqa: E402
 from recipes.vision.data import (  # noqa: E402
@@ -248,8 +249,10 @@ def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path, capsys: pytes
     assert len(list((out / "feature_cache").glob("*.pt"))) == 1
     from recipes.vision.benchmark import main, parse_args
 
-    main(parse_args(["--quick", "--out", str(out), "--seeds", "0", "--methods", "bc,nbcu,iswbc"]))
-    assert "accuracy" not in capsys.readouterr().out.split("Table 4 grid")[0]  # every run was skipped
+    main(*parse_args(["--quick", "--out", str(out), "--seeds", "0", "--methods", "bc,nbcu,iswbc"]))
+    assert "0 runs to do, 6 done already" in capsys.readouterr().out  # every run was skipped
+    assert_logged(out / "logs", "csv", "vision", ["plain_bc_s0"], ["test/accuracy"])
+    assert_logged(out / "logs", "csv", "vision", ["inverted_iswbc_s0"], ["test/accuracy", "weights/ess"])
     assert len(list(csv.DictReader((out / "results.csv").open()))) == len(rows)
 
 
@@ -259,7 +262,7 @@ def test_benchmark_reads_a_domainnet_tree(tmp_path: Path, capsys: pytest.Capture
     for d in ("clipart", "real"):
         _write_tree(tmp_path / "dn" / d, list(PAPER_CLASSES), per_class=3, prefix=d)
     out = tmp_path / "out"
-    main(parse_args(["--data-root", str(tmp_path / "dn"), "--quick", "--no-pretrained", "--seeds", "0",
+    main(*parse_args(["--data-root", str(tmp_path / "dn"), "--quick", "--no-pretrained", "--seeds", "0",
                      "--methods", "nbcu,iswbc", "--out", str(out)]))
     assert "STAND-IN" not in capsys.readouterr().out
     rows = list(csv.DictReader((out / "results.csv").open()))
@@ -275,7 +278,7 @@ def test_noisy_labels_on_an_image_folder_writes_weights_csv(tmp_path: Path) -> N
     from recipes.vision.noisy_labels import main, parse_args
 
     # In-process (the benchmark test covers `python -m`): a second interpreter costs ~15 s of imports.
-    main(parse_args(["--image-folder", str(tmp_path / "imgs"), "--no-pretrained",
+    main(*parse_args(["--image-folder", str(tmp_path / "imgs"), "--no-pretrained",
           "--image-size", "16", "--trusted-fraction", "0.2", "--noise-rate", "0.4", "--epochs", "3",
           "--disc-epochs", "2", "--seeds", "0", "--out", str(out)]))
     rows = list(csv.DictReader((out / "weights.csv").open()))
@@ -292,6 +295,27 @@ def test_noisy_labels_on_an_image_folder_writes_weights_csv(tmp_path: Path) -> N
     assert (out / "weight_histograms.png").is_file()
     with Image.open(out / "suspects.png") as im:  # the 32 lowest-weight supplementary images, 8 a row
         assert im.format == "PNG" and im.size[0] > 1000 and im.size[1] > 700
+
+
+@pytest.mark.parametrize("logger", LOGGERS)
+def test_noisy_labels_logs_every_run_and_its_config_round_trips(tmp_path: Path, monkeypatch, logger: str) -> None:
+    needs(logger)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    _write_tree(tmp_path / "imgs", ["a", "b"], per_class=12)
+    from recipes.vision.noisy_labels import main, parse_args
+
+    def command(argv: list[str]) -> str:
+        return main(*parse_args(argv))
+
+    out = tmp_path / "noisy"
+    command(["--image-folder", str(tmp_path / "imgs"), "--no-pretrained", "--image-size", "16", "--trusted-fraction",
+             "0.3", "--noise-rate", "0.4", "--epochs", "2", "--disc-epochs", "1", "--seeds", "0", "--methods", "bc,iswbc",
+             "--no-progress", "--logger", logger, "--out", str(out)])  # fmt: skip
+    assert_logged(out / "logs", logger, "noisy_labels", ["bc_s0", "iswbc_s0"], ["test/accuracy"])
+    if logger == "csv":
+        assert_logged(out / "logs", logger, "noisy_labels", ["iswbc_s0"], ["weights/ess"])
+    if logger == "csv":
+        assert_round_trip(command, out, tmp_path / "again")
 
 
 def test_noisy_labels_trusted_list_and_errors(tmp_path: Path) -> None:
