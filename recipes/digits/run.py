@@ -19,9 +19,6 @@ Run: ``python -m recipes.digits`` (add ``--help`` for the options).
 
 from __future__ import annotations
 
-import argparse
-import csv
-import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,8 +32,11 @@ from torch.utils.data import DataLoader
 
 from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, UnionDataset, batch_collate, make_union, weighted_mean
 from lightning_iswbc.estimators import FactorisedClassifierRatio
-from recipes.common.loggers import KINDS, describe, finish, make_logger
-from recipes.common.progress import GridProgress, quiet_lightning
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.grid import Cell, run_grid
+from recipes.common.loggers import describe, finish, make_logger
+from recipes.common.progress import quiet_lightning
+from recipes.common.results import Stat, summary, write_csv, write_markdown
 from recipes.common.suspects import write_suspects
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
@@ -49,15 +49,20 @@ class Config:
     settings: list[str] = field(default_factory=lambda: ["symmetric:0.4", "pairflip:0.6"])
     """Noise settings as ``kind:rate``; kind is ``symmetric`` or ``pairflip``."""
     methods: list[str] = field(default_factory=lambda: list(METHODS))
+    """Learners, a subset of bc, nbcu, iswbc, iswbc_paper, oracle."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """One run per (setting, method, seed)."""
     n_trusted: int = 100
     """Clean trusted samples (the rest of the training split is supplementary)."""
     test_fraction: float = 0.3
+    """Clean held-out test split."""
     steps: int = 1500
     """Classifier gradient steps, the same for every method."""
     batch_size: int = 64
     lr: float = 1e-3
+    """Adam learning rate of the classifier."""
     hidden: int = 256
+    """Classifier hidden width (two layers)."""
     estimator_steps: int = 500
     """ISW-BC (default estimator): steps of the cross-fitted p_E/p_U heads before refinement."""
     refine_steps: int = 1000
@@ -69,6 +74,7 @@ class Config:
     disc_steps: int = 300
     """``iswbc_paper``: discriminator steps before the classifier trains and per refresh."""
     disc_lr: float = 1e-3
+    """``iswbc_paper``: discriminator learning rate, hidden width and weight decay."""
     disc_hidden: int = 256
     disc_weight_decay: float = 1e-4
     clip_max: float = 10.0
@@ -78,13 +84,7 @@ class Config:
     (``pretrain``). ``classifier``: it sees the classifier's own penultimate features
     (shared backbone, gradient stopped) and is re-fitted every ``refresh_every`` epochs."""
     refresh_every: int = 10
-    out: str = "runs/digits"
-    progress: bool = True
-    """One progress bar over the grid's runs."""
-    verbose: bool = False
-    """Lightning's own output for every run (its progress bar, banners and tips)."""
-    logger: str = "csv"
-    """Where every run's metrics go: ``csv``, ``tensorboard``, ``wandb`` (offline) or ``none``; under ``out/logs``."""
+    """``iswbc_paper`` with ``disc_input="classifier"``: epochs between discriminator refits."""
 
 
 # ---------------------------------------------------------------------------- data
@@ -150,7 +150,10 @@ class Classifier(L.LightningModule):
         return float((self.net(data["obs"]).argmax(1) == data["action"]).float().mean())
 
 
-def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict[str, object]:
+def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: str = "runs/digits", logger: str = "none",
+            verbose: bool = False, suspects: bool = False) -> dict[str, object]:  # fmt: skip
+    """One (method, setting, seed): its row; with ``suspects`` (ISW-BC) also ``weights_<setting>.csv``
+    and ``suspects_<setting>.png`` in ``out``."""
     data = make_data(kind, rate, seed, cfg)
     expert, supp, flags = data["expert"], data["supplementary"], data["is_corrupted"]
     assert isinstance(expert, dict) and isinstance(supp, dict) and isinstance(flags, torch.Tensor)
@@ -182,10 +185,10 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     L.seed_everything(seed, verbose=False)
     model = Classifier(cfg.hidden, cfg.lr)
-    logger = make_logger(cfg.logger, Path(cfg.out) / "logs", name="digits", version=f"{kind}_{rate}-{method}-s{seed}")
+    log = make_logger(logger, Path(out) / "logs", name="digits", version=f"{kind}_{rate}-{method}-s{seed}")
     trainer = L.Trainer(
-        max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=logger, log_every_n_steps=50,
-        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=cfg.verbose, callbacks=callbacks,
+        max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=log, log_every_n_steps=50,
+        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=verbose, callbacks=callbacks,
     )
     start = time.time()
     loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
@@ -195,111 +198,71 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config) -> dict
     assert isinstance(test, dict)
     row: dict[str, object] = {"setting": f"{kind}:{rate}", "method": method, "seed": seed,
                               "accuracy": model.accuracy(test), "wall_s": round(time.time() - start, 2)}
-    finish(logger, {"test/accuracy": float(row["accuracy"])}, step=trainer.global_step,  # type: ignore[arg-type]
+    finish(log, {"test/accuracy": float(row["accuracy"])}, step=trainer.global_step,  # type: ignore[arg-type]
            weights=disc.weights if disc is not None else None)  # fmt: skip
     if disc is not None:
         m = disc.weight_metrics()
         row |= {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"], "mean_w_clean": m["weights/mean_clean"],
                 "mean_w_corrupted": m["weights/mean_corrupted"], "auc_clean_vs_corrupted": m["weights/auc_clean_vs_corrupted"]}
-        if method == "iswbc" and seed == cfg.seeds[0] and disc.weights is not None:  # `suspects`; not a CSV column
+        if suspects and disc.weights is not None:
             union = train
             assert isinstance(union, UnionDataset)
             x = torch.cat([expert["obs"], supp["obs"]])
             with torch.no_grad():
                 pred = model.net(x).argmax(1)
-            row["_suspects"] = {"image": x.reshape(-1, 8, 8), "given_label": torch.cat([expert["action"], supp["action"]]),
-                                "prediction": pred, "weight": disc.weights.detach().cpu(),
-                                "trusted": union.is_expert, "corrupted": union.is_corrupted}  # fmt: skip
+            tag, image = f"{kind}_{rate}", x.reshape(-1, 8, 8)
+            write_suspects(Path(out) / f"weights_{tag}.csv", Path(out) / f"suspects_{tag}.png", lambda i: image[i].numpy(),
+                           given_label=torch.cat([expert["action"], supp["action"]]), prediction=pred,
+                           weight=disc.weights.detach().cpu(), trusted=union.is_expert, corrupted=union.is_corrupted,
+                           cmap="gray_r", title=f"digits {kind}:{rate}, ISW-BC seed {seed}")  # fmt: skip
     return row
 
 
 # ---------------------------------------------------------------------------- table
 def summarize(rows: list[dict[str, object]], cfg: Config) -> str:
-    def ms(vals: list[float], pct: bool = True) -> str:
-        scale = 100 if pct else 1
-        if not vals:
-            return "-"
-        sd = statistics.stdev(vals) * scale if len(vals) > 1 else 0.0
-        return f"{statistics.mean(vals) * scale:.1f} ± {sd:.1f}" if pct else f"{statistics.mean(vals):.2f} ± {sd:.2f}"
-
-    lines = [
-        f"Noisy-label digits: {cfg.n_trusted} trusted samples, seeds {cfg.seeds}, {cfg.steps} steps; "
-        "test accuracy (%) on a clean split, mean ± std over seeds",
-        "",
-        "| setting | method | accuracy (%) | ESS (fraction) | mean w trusted | mean w clean | mean w corrupted "
-        "| AUC clean vs corrupted |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for setting in cfg.settings:
-        for method in cfg.methods:
-            rs = [r for r in rows if r["setting"] == setting and r["method"] == method]
-            col = lambda k, rs=rs: [float(r[k]) for r in rs if k in r]  # type: ignore[arg-type]  # noqa: E731
-            lines.append(
-                f"| {setting} | {method} | {ms(col('accuracy'))} | {ms(col('ess'), False)} | "
-                f"{ms(col('mean_w_trusted'), False)} | "
-                f"{ms(col('mean_w_clean'), False)} | {ms(col('mean_w_corrupted'), False)} | "
-                f"{ms(col('auc_clean_vs_corrupted'), False)} |"
-            )
-    return "\n".join(lines)
+    """Test accuracy and the weights' diagnostics per (setting, method), mean ± sample std over seeds."""
+    weights = [("ESS (fraction)", "ess"), ("mean w trusted", "mean_w_trusted"), ("mean w clean", "mean_w_clean"),
+               ("mean w corrupted", "mean_w_corrupted"), ("AUC clean vs corrupted", "auc_clean_vs_corrupted")]  # fmt: skip
+    columns = [Stat("accuracy (%)", "accuracy", scale=100, ddof=1), *(Stat(h, k, digits=2, ddof=1) for h, k in weights)]
+    cells = [(s, m) for s in cfg.settings for m in cfg.methods]
+    table = summary([r for r in rows if (r["setting"], r["method"]) in cells], by=("setting", "method"), columns=columns,
+                    order=cells.index)  # fmt: skip
+    return (f"Noisy-label digits: {cfg.n_trusted} trusted samples, seeds {cfg.seeds}, {cfg.steps} steps; "
+            f"test accuracy (%) on a clean split, mean ± std over seeds\n\n{table}")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, object]]:
-    cfg = Config()
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--settings", default=",".join(cfg.settings), help="kind:rate list, kind symmetric|pairflip")
-    p.add_argument("--methods", default=",".join(cfg.methods), help=f"subset of {','.join(METHODS)}")
-    p.add_argument("--seeds", default=",".join(map(str, cfg.seeds)))
-    for name in ("n_trusted", "steps", "batch_size", "disc_steps", "estimator_steps", "refine_steps", "rounds"):
-        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(cfg, name))
-    p.add_argument("--delta", type=float, default=cfg.delta, help="ISW-BC: drop weights below this (the paper's δ)")
-    p.add_argument("--clip-max", type=float, default=cfg.clip_max, help="cap on the importance weights")
-    p.add_argument("--out", default=cfg.out, help="folder for results.csv and results.md")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar over the runs")
-    p.add_argument("--verbose", action="store_true", help="show Lightning's own output (a progress bar per run)")
-    p.add_argument("--logger", default=cfg.logger, choices=KINDS, help="where each run's metrics go (under OUT/logs)")
-    a = p.parse_args(argv)
-    cfg = Config(settings=a.settings.split(","), methods=a.methods.split(","), seeds=[int(s) for s in a.seeds.split(",")],
-                 n_trusted=a.n_trusted, steps=a.steps, batch_size=a.batch_size, disc_steps=a.disc_steps,
-                 estimator_steps=a.estimator_steps,
-                 refine_steps=a.refine_steps, rounds=a.rounds, delta=a.delta, clip_max=a.clip_max, out=a.out,
-                 progress=not a.no_progress, verbose=a.verbose, logger=a.logger)
+    cli = CLI(__doc__)
+    cli.add(Config)
+    cli.add(GridOptions, defaults={"out": "runs/digits"})
+    args = cli.parse(argv)
+    cfg, opts = args.make(Config), args.make(GridOptions)
     for m in cfg.methods:
         if m not in METHODS:
-            p.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+            cli.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
     settings = []
     for s in cfg.settings:
         kind, _, rate = s.partition(":")
         try:
             settings.append((kind, float(rate)))
         except ValueError:
-            p.error(f"a setting should look like symmetric:0.4, got {s!r}")
+            cli.error(f"a setting should look like symmetric:0.4, got {s!r}")
     torch.set_num_threads(1)  # MLP-sized work: one thread is fastest on a small machine
-    grid = [(m, k, r, seed) for k, r in settings for seed in cfg.seeds for m in cfg.methods]
-    rows = []
-    with quiet_lightning(cfg.verbose), GridProgress([f"{k}:{r} {m} seed {s}" for m, k, r, s in grid],
-                                                    enabled=cfg.progress) as bar:  # fmt: skip
-        for m, k, r, seed in grid:
-            with bar.run(f"{k}:{r} {m} seed {seed}"):
-                rows.append(run_one(m, k, r, seed, cfg))
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    pictures = []
-    for r in rows:
-        info = r.pop("_suspects", None)
-        if info is not None:
-            tag, image = str(r["setting"]).replace(":", "_"), info.pop("image")
-            pictures += write_suspects(out / f"weights_{tag}.csv", out / f"suspects_{tag}.png",
-                                       lambda i, image=image: image[i].numpy(), **info, cmap="gray_r",
-                                       title=f"digits {r['setting']}, ISW-BC seed {r['seed']}")
-    with open(out / "results.csv", "w", newline="") as f:
-        keys = list(dict.fromkeys(k for r in rows for k in r))
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
+    out = Path(opts.out)
+    cli.save(out / "config.yaml", args)
+    same = {k: v for k, v in asdict(cfg).items() if k not in ("settings", "methods", "seeds")}
+    cells = [Cell(f"{k}_{r}-{m}-s{seed}", f"{k}:{r} {m} seed {seed}",
+                  (m, k, r, seed, cfg, str(out), opts.logger, opts.verbose, m == "iswbc" and seed == cfg.seeds[0]),
+                  {**same, "setting": f"{k}:{r}", "method": m, "seed": seed})
+             for k, r in settings for seed in cfg.seeds for m in cfg.methods]  # fmt: skip
+    with quiet_lightning(opts.verbose):
+        rows, _ = run_grid(cells, run_one, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
+                           line=lambda r: f"accuracy {100 * float(r['accuracy']):.1f}%")  # type: ignore[arg-type]  # fmt: skip
+    write_csv(out / "results.csv", rows)
     table = summarize(rows, cfg)
-    (out / "results.md").write_text(table + "\n")
-    (out / "config.txt").write_text(repr(asdict(cfg)) + "\n")
-    written = ", ".join(str(f) for f in [out / "results.csv", out / "results.md", *pictures])
-    logs = describe(cfg.logger, out / "logs")
+    write_markdown(out / "results.md", table)
+    pictures = [p for k, r in settings for p in (out / f"weights_{k}_{r}.csv", out / f"suspects_{k}_{r}.png") if p.exists()]
+    written = ", ".join(str(f) for f in [out / "results.csv", out / "results.md", out / "config.yaml", *pictures])
+    logs = describe(opts.logger, out / "logs")
     print("\n" + table + f"\n\nwritten: {written}" + (f"\n{logs}" if logs else ""))
     return rows
