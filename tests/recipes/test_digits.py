@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("sklearn")
+from recipe_checks import assert_round_trip  # noqa: E402
+
 from recipes.digits.run import corrupt  # noqa: E402
 
 ROOT = Path(__file__).parents[2]
@@ -92,3 +94,7 @@ def test_every_run_logs_its_metrics(tmp_path: Path, logger: str) -> None:
             assert list((logs / "digits" / run).glob("events.out.tfevents.*")), run
     else:
         assert len(list((logs / "wandb").glob("offline-run-*"))) == 2
+    if logger == "csv":
+        from recipes.digits.run import main
+
+        assert_round_trip(main, tmp_path, tmp_path / "again", "--no-progress")
