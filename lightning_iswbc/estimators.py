@@ -56,6 +56,7 @@ __all__ = [
     "FitContext",
     "FoldSplit",
     "RatioEstimator",
+    "fit_label_channel",
     "make_estimator",
 ]
 
@@ -572,16 +573,33 @@ class ConditionalRatio(RatioEstimator):
 class FactorisedClassifierRatio(RatioEstimator):
     """``log w = log p_E(y|x) − log p_U(y|x) [+ α · log d_E(x)/d_U(x)]`` from cross-fitted classifier heads.
 
+    ``p_U`` is modelled one of two ways:
+
+    - ``channel=True`` (default): the union's labels are the trusted labels passed through a
+      noisy channel, ``p_U(ỹ|x) = Σ_y p_E(y|x) T[y, ỹ]``. ``T`` (``C × C``, rows sum to 1) is
+      fitted by EM on the union's out-of-fold ``p_E``: the log-likelihood is concave in ``T``, so
+      the fit has no bad local optimum. ``p_U`` then shares ``p_E``'s errors instead of adding
+      its own, and a hard clean sample that ``p_E`` finds unlikely (but likelier than the
+      classes its label could have been flipped *from*) keeps a fair weight. Right when the
+      corruption depends on the label (symmetric, pair-flip, "some actions replaced by random
+      ones"); for noise that depends on ``x`` itself use ``channel=False``.
+    - ``channel=False``: a second group of heads fitted on the union.
+
     Round 0 fits, for every fold ``k`` at once, a classifier ``p_E`` on the trusted samples outside
-    fold ``k`` and a classifier ``p_U`` on all union samples outside it. Each refinement round
+    fold ``k`` (and with ``channel=False`` a classifier ``p_U`` on all union samples outside it). Each refinement round
     refits ``p_E`` on the union outside fold ``k``, drawn ∝ the previous round's weights (trusted
     samples at weight 1, weights below ``select_below`` dropped): with more clean data ``p_E``
     knows the clean labels better, and the ratio sharpens. A refinement round's sampling weights
     come from members that saw the other folds, so from round 1 on a sample's weight depends on
     its own fold only through the *other* samples' weights (never through a model fitted on it).
-    The round kept is the one whose ``p_E``
-    predicts the **held-out trusted labels** best (out-of-fold log-loss): chosen from trusted data
-    alone, with no corruption flag or reward.
+    The round kept is chosen by an out-of-fold criterion that needs no corruption flag or reward:
+    with ``channel=True`` the held-out log-likelihood of **all the union's labels** under the
+    channel model (``p_E`` through ``T``); with ``channel=False`` the held-out log-loss of the
+    trusted labels. (The trusted log-loss favours early rounds: round 0's trusted-only heads
+    select the union samples that agree with the trusted labels, so round 1's heads have seen
+    look-alikes of every trusted sample. On the digits protocol, 6 runs, the union criterion
+    picked round 3 five times and round 2 once, the rounds whose ``p_E`` was most accurate on the
+    clean samples (within 0.6 points); the trusted one picked round 1 every time.)
 
     Args:
         folds: number of folds ``K``.
@@ -598,6 +616,7 @@ class FactorisedClassifierRatio(RatioEstimator):
             samples' out-of-fold log-loss, ``p_U`` on the union's): heads fitted to zero
             training loss are overconfident, which turns every hard clean sample into a
             "contradiction" and drops it.
+        channel: model ``p_U`` as ``p_E`` through a fitted label-noise channel (above).
         marginal: keyword arguments of that marginal :class:`CrossFitDiscriminator`.
     """
 
@@ -606,7 +625,8 @@ class FactorisedClassifierRatio(RatioEstimator):
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 64,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
                  select_below: float = 0.5, clip: float = 10.0, marginal_power: float = 0.0,
-                 calibrate: bool = False, marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
+                 calibrate: bool = False, channel: bool = True,
+                 marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
@@ -616,7 +636,8 @@ class FactorisedClassifierRatio(RatioEstimator):
         self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
         self.select_below, self.clip, self.marginal_power = select_below, clip, marginal_power
-        self.calibrate = calibrate
+        self.calibrate, self.channel = calibrate, channel
+        self.channel_matrix: Tensor | None = None
         self.temperatures = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.marginal = CrossFitDiscriminator(use_target=False, **(marginal or {}))
         self.round_logloss: list[float] = []
@@ -661,20 +682,28 @@ class FactorisedClassifierRatio(RatioEstimator):
         is_e = ctx.union.is_expert
         x0, _ = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
         base = self._fits * 16
-        heads = _FoldEnsemble(ctx, folds, 2, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
+        groups = 1 if self.channel else 2
+        heads = _FoldEnsemble(ctx, folds, groups, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
                               self.weight_decay, tag=base + 3)  # fmt: skip
-        self._fit_heads(ctx, heads, [is_e.float(), torch.ones(len(is_e))], self.steps)
-        lp = self._log_probs(heads, ctx)
-        is_e_d = is_e.to(lp.device)
-        lp_e, t_e = self._calibrated(heads, lp, 0, is_e_d)
-        lp_u, t_u = self._calibrated(heads, lp, 1, torch.ones_like(is_e_d))
-        one = self.temperatures.index(1.0)
-        gauge = _gauge(heads.in_fold(lp[..., one], 0) - heads.in_fold(lp[..., one], 1),
-                       heads.out_of_fold(lp[..., one], 0) - heads.out_of_fold(lp[..., one], 1), is_e_d)  # fmt: skip
-        temps = [t_e]
-        best_logr, best_loss = lp_e - lp_u, float(-lp_e[is_e_d].mean())
+        self._fit_heads(ctx, heads, [is_e.float(), torch.ones(len(is_e))][:groups], self.steps)
+        if self.channel:
+            logr, in_logr, loss, trusted_loss, t_e = self._channel_ratio(ctx, heads, is_e)
+            gauge, t_u = _gauge(in_logr, logr, is_e.to(logr.device)), float("nan")
+            lp_u = None
+        else:
+            lp = self._log_probs(heads, ctx)
+            is_e_d = is_e.to(lp.device)
+            lp_e, t_e = self._calibrated(heads, lp, 0, is_e_d)
+            lp_u, t_u = self._calibrated(heads, lp, 1, torch.ones_like(is_e_d))
+            one = self.temperatures.index(1.0)
+            gauge = _gauge(heads.in_fold(lp[..., one], 0) - heads.in_fold(lp[..., one], 1),
+                           heads.out_of_fold(lp[..., one], 0) - heads.out_of_fold(lp[..., one], 1), is_e_d)  # fmt: skip
+            logr, loss = lp_e - lp_u, float(-lp_e[is_e_d].mean())
+            trusted_loss = loss
+        is_e_d = is_e.to(logr.device)
+        temps, channels, trusted_losses = [t_e], [self.channel_matrix], [trusted_loss]
+        best_logr, best_loss = logr, loss
         self.round_logloss = [best_loss]
-        logr = best_logr
         for r in range(self.rounds):
             w = logr.exp().clamp(max=self.clip)
             w = torch.where(w >= self.select_below, w, torch.zeros_like(w))
@@ -683,32 +712,119 @@ class FactorisedClassifierRatio(RatioEstimator):
                                   self.weight_decay, tag=base + 4 + r)  # fmt: skip
             refit.split = heads.split  # same folds: a sample's p_E and p_U never saw it
             self._fit_heads(ctx, refit, [w], self.refine_steps)
-            lp_e, t_r = self._calibrated(refit, self._log_probs(refit, ctx), 0, is_e_d)
+            if self.channel:
+                logr, _, loss, trusted_loss, t_r = self._channel_ratio(ctx, refit, is_e)
+            else:
+                assert lp_u is not None
+                lp_e, t_r = self._calibrated(refit, self._log_probs(refit, ctx), 0, is_e_d)
+                logr, loss = lp_e - lp_u, float(-lp_e[is_e_d].mean())
+                trusted_loss = loss
             temps.append(t_r)
-            logr = lp_e - lp_u
-            loss = float(-lp_e[is_e_d].mean())
+            trusted_losses.append(trusted_loss)
+            channels.append(self.channel_matrix)
             self.round_logloss.append(loss)
             if loss < best_loss:
                 best_logr, best_loss = logr, loss
+        kept = self.round_logloss.index(best_loss)
+        self.channel_matrix = channels[kept]
         self.diagnostics = {
-            "disc/heldout_trusted_logloss": best_loss,
-            "disc/rounds_kept": float(self.round_logloss.index(best_loss)),
+            "disc/heldout_trusted_logloss": trusted_losses[kept],
+            "disc/rounds_kept": float(kept),
             "disc/memorisation": gauge,
-            "disc/temperature_expert": temps[self.round_logloss.index(best_loss)],
-            "disc/temperature_union": t_u,
+            "disc/temperature_expert": temps[kept],
         }
+        if self.channel and self.channel_matrix is not None:
+            self.diagnostics["disc/channel_clean_fraction"] = self._clean_fraction(ctx)
+            self.diagnostics["disc/heldout_union_logloss"] = best_loss
+        else:
+            self.diagnostics["disc/temperature_union"] = t_u
         if self.marginal_power > 0:
             best_logr = best_logr + self.marginal_power * self.marginal.fit(ctx)
             self.diagnostics |= self.marginal.diagnostics
         self._fits += 1
         return best_logr
 
+    def _channel_ratio(self, ctx: FitContext, ens: _FoldEnsemble,
+                       is_e: Tensor) -> tuple[Tensor, Tensor, float, float, float]:  # fmt: skip
+        """Out-of-fold and in-fold ``log p_E(ỹ|x) − log Σ_y p_E(y|x) T[y, ỹ]`` with ``T`` fitted by EM
+        on the out-of-fold ``p_E`` (stored in :attr:`channel_matrix`); the union's held-out
+        log-loss under the channel model (the round-selection criterion), the held-out trusted
+        log-loss, and the temperature used."""
+        assert ctx.num_classes is not None
+        c, folds = ctx.num_classes, ens.folds
+        fold = ens.split.fold.to(ctx.device)
+
+        def logits(b: dict[str, Any]) -> Tensor:
+            x, y = _xy(ctx, b)
+            out = ens.net(x.unsqueeze(0).expand(ens.net.members, *x.shape))  # [K, B, C]
+            f, ar = fold[b["index"].to(ctx.device)], torch.arange(len(x), device=ctx.device)
+            return torch.cat([out[f, ar], out[(f + 1) % folds, ar], y.reshape(-1, 1).float()], -1)
+
+        flat = ctx.over_union(logits, ctx.inference_batch_size, 2 * c + 1)
+        oof, inf, y = flat[:, :c], flat[:, c : 2 * c], flat[:, -1].long()
+        is_e_d = is_e.to(flat.device)
+        losses = [float(-torch.log_softmax(oof[is_e_d] / t, -1).gather(1, y[is_e_d, None]).mean())
+                  for t in self.temperatures]  # fmt: skip
+        j = int(torch.tensor(losses).argmin()) if self.calibrate else self.temperatures.index(1.0)
+        t = self.temperatures[j]
+        lp, lp_in = torch.log_softmax(oof / t, -1), torch.log_softmax(inf / t, -1)
+        log_t = fit_label_channel(lp, y).log()
+        self.channel_matrix = log_t.exp().cpu()
+
+        def ratio(lpx: Tensor) -> tuple[Tensor, Tensor]:
+            noisy = torch.logsumexp(lpx + log_t[:, y].T, dim=1)  # log p_U(ỹ|x) under the channel
+            return lpx.gather(1, y[:, None]).squeeze(1) - noisy, noisy
+
+        (logr, noisy), (in_logr, _) = ratio(lp), ratio(lp_in)
+        return logr, in_logr, float(-noisy.mean()), losses[j], t
+
+    def _clean_fraction(self, ctx: FitContext) -> float:
+        """The channel's estimate of the fraction of union labels that are the trusted labeller's:
+        ``Σ_y P(y) T[y, y]`` with ``P(y)`` the union's label frequencies."""
+        assert self.channel_matrix is not None
+        y = ctx.over_union(lambda b: _xy(ctx, b)[1].reshape(-1, 1).float(), ctx.inference_batch_size, 1).long().cpu()
+        freq = torch.bincount(y, minlength=len(self.channel_matrix)).float()
+        return float((freq / freq.sum() * self.channel_matrix.diag()).sum())
+
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "round_logloss": list(self.round_logloss)}
+        state = {**super().state_dict(), "round_logloss": list(self.round_logloss)}
+        if self.channel_matrix is not None:
+            state["channel_matrix"] = self.channel_matrix.tolist()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.round_logloss = list(state.get("round_logloss", []))
+        if "channel_matrix" in state:
+            self.channel_matrix = torch.tensor(state["channel_matrix"])
+
+
+def fit_label_channel(log_p: Tensor, y: Tensor, iters: int = 100, tol: float = 1e-6, prior: float = 1e-3) -> Tensor:
+    """The label-noise channel ``T[y, ỹ] = P(observed ỹ | clean y)`` that maximises
+    ``Σ_i log Σ_y p(y|x_i) T[y, ỹ_i]`` given clean-label log-probabilities ``log_p`` ``[n, C]`` and the
+    observed labels ``y`` ``[n]``, by EM (the objective is concave in ``T``: no bad local optimum).
+    ``prior`` is a pseudo-count per cell (a class never seen keeps a uniform row).
+
+    Example:
+        >>> p = torch.eye(3)[torch.tensor([0, 1, 2, 0, 1, 2])] * 0.98 + 0.01  # a sure classifier
+        >>> fit_label_channel(p.log(), torch.tensor([0, 1, 2, 1, 1, 2])).diag().round(decimals=1)
+        tensor([0.5000, 1.0000, 1.0000])
+    """
+    n, c = log_p.shape
+    p = log_p.exp().double()
+    y = y.to(p.device).long()
+    t = torch.full((c, c), 0.5 / max(1, c - 1), dtype=p.dtype, device=p.device).fill_diagonal_(0.5)
+    onehot = nn.functional.one_hot(y, c).to(p.dtype)  # [n, C]
+    for _ in range(iters):
+        q = p * t[:, y].T  # [n, C]: P(clean = y, observed ỹ_i | x_i)
+        q = q / q.sum(1, keepdim=True).clamp_min(1e-300)
+        counts = q.T @ onehot + prior  # [C clean, C observed]
+        new = counts / counts.sum(1, keepdim=True)
+        done = float((new - t).abs().max()) < tol
+        t = new
+        if done:
+            break
+    return t.clamp_min(1e-12).to(log_p.dtype)
 
 
 def _platt(logits: Tensor, is_e: Tensor) -> tuple[float, float]:

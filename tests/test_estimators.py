@@ -19,6 +19,7 @@ from lightning_iswbc.estimators import (
     EnsembleMLP,
     FactorisedClassifierRatio,
     FoldSplit,
+    fit_label_channel,
     make_estimator,
 )
 
@@ -91,9 +92,11 @@ def test_out_of_fold_weights_do_not_depend_on_their_own_fold(name: str) -> None:
             return CrossFitDiscriminator(folds=4, steps=60, batch_size=32, hidden_sizes=(16,))
         if name == "conditional":  # the residual form: marginal and residual nets per fold
             return ConditionalRatio(folds=4, steps=60, batch_size=32, hidden_sizes=(16,), residual=True)
-        # Calibration fits one temperature per head group on every fold's held-out predictions:
-        # the only quantity shared across folds, switched off here.
-        return FactorisedClassifierRatio(folds=4, steps=60, rounds=0, batch_size=32, hidden_sizes=(16,), calibrate=False)
+        # Calibration fits one temperature per head group on every fold's held-out predictions, and
+        # the default label channel one C x C matrix on all of them: the quantities shared across
+        # folds (a few numbers fitted on every sample, not a network), switched off here.
+        return FactorisedClassifierRatio(folds=4, steps=60, rounds=0, batch_size=32, hidden_sizes=(16,), calibrate=False,
+                                         channel=False)  # fmt: skip
 
     cb = fit_weights(expert, supp, estimator(), target_embedding="onehot", num_classes=2)
     split = FoldSplit(240, folds=4, seed=cb.seed + 7919 * (1 if name == "crossfit" else 3))
@@ -143,17 +146,39 @@ def test_trusted_points_get_their_true_ratio_with_a_small_trusted_set() -> None:
     assert float(wp[:n_e].mean() / true[:n_e].mean()) > 1.25 * ratio
 
 
-def test_factorised_finds_label_noise_and_reports_honest_diagnostics() -> None:
+@pytest.mark.parametrize("channel", [True, False])
+def test_factorised_finds_label_noise_and_reports_honest_diagnostics(channel: bool) -> None:
     expert, supp, bad = label_noise_problem(n_e=40, n_s=400)
-    est = FactorisedClassifierRatio(folds=4, steps=150, refine_steps=150, rounds=1, batch_size=32, hidden_sizes=(16,))
+    est = FactorisedClassifierRatio(folds=4, steps=150, refine_steps=150, rounds=1, batch_size=32, hidden_sizes=(16,),
+                                    channel=channel)  # fmt: skip
     cb = fit_weights(expert, supp, est, bad=bad, target_embedding="onehot", num_classes=2)
     m = cb.weight_metrics()
     assert m["weights/auc_clean_vs_corrupted"] > 0.9
     d = est.diagnostics
-    assert set(d) == {"disc/heldout_trusted_logloss", "disc/rounds_kept", "disc/memorisation", "disc/temperature_expert",
-                      "disc/temperature_union"}
+    common = {"disc/heldout_trusted_logloss", "disc/rounds_kept", "disc/memorisation", "disc/temperature_expert"}
+    extra = {"disc/channel_clean_fraction", "disc/heldout_union_logloss"} if channel else {"disc/temperature_union"}
+    assert set(d) == common | extra
     assert math.isfinite(d["disc/heldout_trusted_logloss"]) and d["disc/rounds_kept"] in (0.0, 1.0)
     assert len(est.round_logloss) == 2
+    if channel:  # the channel's estimate of the clean fraction of the union's labels
+        truth = (40 + float((~bad).sum())) / 440
+        assert abs(d["disc/channel_clean_fraction"] - truth) < 0.08, (d, truth)
+        assert est.channel_matrix is not None and est.channel_matrix.shape == (2, 2)
+        restored = FactorisedClassifierRatio(channel=True)
+        restored.load_state_dict(est.state_dict())
+        assert restored.channel_matrix is not None and torch.equal(restored.channel_matrix, est.channel_matrix)
+
+
+def test_label_channel_is_recovered_from_clean_posteriors() -> None:
+    g = torch.Generator().manual_seed(0)
+    n, c = 6000, 3
+    p = torch.distributions.Dirichlet(torch.full((c,), 0.3)).sample((n,))  # clean-label posteriors
+    clean = torch.multinomial(p, 1, generator=g).squeeze(1)
+    true_t = torch.tensor([[0.6, 0.4, 0.0], [0.0, 0.8, 0.2], [0.1, 0.1, 0.8]])
+    observed = torch.multinomial(true_t[clean], 1, generator=g).squeeze(1)
+    fitted = fit_label_channel(p.clamp_min(1e-12).log(), observed)
+    assert torch.allclose(fitted.sum(1), torch.ones(c), atol=1e-5)
+    torch.testing.assert_close(fitted, true_t, atol=0.06, rtol=0.0)
 
 
 @pytest.mark.parametrize("residual", [False, True])
