@@ -16,6 +16,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 from torchmetrics.functional.classification import binary_auroc
@@ -23,7 +24,7 @@ from typing_extensions import override
 
 from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch, tensor_bytes
 from lightning_iswbc.discriminator import TargetEmbedding, make_target_embedding
-from lightning_iswbc.functional.weights import effective_sample_size
+from lightning_iswbc.functional.weights import effective_sample_size, rank_auc
 from lightning_iswbc.sampler import ImportanceWeightedSampler
 
 __all__ = ["WeightingCallback"]
@@ -161,6 +162,7 @@ class WeightingCallback(Callback):
         self._weight_read_checked = False
         self._attached = False
         self._fingerprint: dict[str, Any] | None = None
+        self._swap_warned = False  # the swapped-arguments warning, at most once per fit
 
     @property
     def state_key(self) -> str:
@@ -196,7 +198,7 @@ class WeightingCallback(Callback):
     @override
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         self._attached = True
-        self._sampler_checked = self._weight_read_checked = False
+        self._sampler_checked = self._weight_read_checked = self._swap_warned = False
         self._device = trainer.strategy.root_device
         self._world_size = trainer.world_size
         self._rank = trainer.global_rank
@@ -385,10 +387,48 @@ class WeightingCallback(Callback):
             mine = torch.cat(gathered)[:n]
         return mine.squeeze(1) if width == 1 else mine
 
-    def _set_union_weights(self, w: Tensor) -> None:
+    def _set_union_weights(self, w: Tensor, *, check_ranking: bool = False) -> None:
+        """Keep ``w`` as every union sample's weight. ``check_ranking``: ``w`` comes from a network
+        just fitted in sample on :attr:`expert` (label 1) against the union, so the union's own
+        trusted part should rank high; see :meth:`_warn_if_trusted_ranked_low`."""
         self._weights = w.detach().to(self._device)
         if self.sampler is not None:
             self.sampler.set_weights(self._weights.cpu())
+        if check_ranking and not self._swap_warned:
+            self._warn_if_trusted_ranked_low()
+
+    # A ranking this far below chance (AUC < 0.4, z < -3) is neither noise (chance stays within
+    # |z| ~ 1) nor estimation error: fitted in sample, correct runs rank the trusted part far above
+    # (paper's discriminator 0.98-1.00 and DemoDICE 0.77-1.00 on MuJoCo with 50 trusted transitions,
+    # 1.00 on the vision stand-in, 0.65-0.86 on the digits job's data), swapped ones 0.13-0.39.
+    _SWAP_AUC, _SWAP_Z = 0.4, -3.0
+
+    def _warn_if_trusted_ranked_low(self) -> None:
+        """Warn (once per fit) when the weights rank the union's trusted part clearly *below* its
+        supplementary part. The network was fitted to score :attr:`expert` high, so that happens
+        when the union's trusted part is not that set: ``make_union(supplementary, trusted)``,
+        or the callback given the supplementary set as ``expert``."""
+        assert self._weights is not None
+        is_e = self.union.is_expert
+        if bool(is_e.all()):
+            return
+        auc, z = rank_auc(self._weights, is_e)
+        if not (auc < self._SWAP_AUC and z < self._SWAP_Z):
+            return
+        self._swap_warned = True
+        w = self._weights.detach().float().cpu()
+        n_e = len(self.expert)  # type: ignore[arg-type]
+        rank_zero_warn(
+            f"After fitting, {type(self).__name__}'s weights rank the union's trusted samples below its "
+            f"supplementary ones (AUC trusted vs supplementary {float(auc):.2f}, z = {float(z):.1f}; mean weight "
+            f"{float(w[is_e].mean()):.3g} on the union's {int(is_e.sum())} trusted samples, {float(w[~is_e].mean()):.3g} "
+            f"on its {int((~is_e).sum())} supplementary ones). The weighting network was fitted to score the callback's "
+            f"`expert` set ({n_e} samples) high, so the union's trusted part is probably not that set: the trusted and "
+            "supplementary sets look swapped. Build the union as make_union(trusted, supplementary) and pass the same "
+            "trusted set first to the callback: "
+            f"{type(self).__name__}(trusted, union, ...)",
+            category=UserWarning,
+        )
 
     def weight_metrics(self) -> dict[str, float]:
         """Metrics of the current union weights (``weights/...``); empty before the first fit

@@ -191,14 +191,15 @@ class DemoDICECallback(DiscriminatorCallback):
         return demodice_weights(adv, self.alpha)
 
     @override
-    def _refresh_union_weights(self, pl_module: pl.LightningModule) -> None:
+    def _refresh_union_weights(self, pl_module: pl.LightningModule, check_ranking: bool = True) -> None:
         def adv_of(b: dict[str, Any]) -> Tensor:
             r = demodice_reward(self._logits(pl_module, b))
             s, s_next = self._encode(pl_module, b[self.input_key]), self._encode(pl_module, b[self.next_input_key])
             values = self._nu(torch.cat([s, s_next]))
             return demodice_advantage(r, values[: len(s)], values[len(s) :], self._done(b), self.gamma)
 
-        self._set_union_weights(demodice_weights(self._over_union(adv_of, self.inference_batch_size), self.alpha))
+        self._set_union_weights(demodice_weights(self._over_union(adv_of, self.inference_batch_size), self.alpha),
+                                check_ranking=check_ranking)
 
     # ----------------------------------------------------------------- pieces
     def _nu(self, s: Tensor) -> Tensor:

@@ -108,7 +108,19 @@ class DiscriminatorCallback(WeightingCallback):
         name: distinguishes two instances in a checkpoint.
 
     Raises:
-        ValueError: on inconsistent settings (told which and how to fix).
+        ValueError: on inconsistent settings (told which and how to fix), and when a cross-fitted
+            estimator's expert set is not the size of the union's expert part (named a swap when
+            it is the size of the union's other part).
+
+    Warns:
+        UserWarning: once per fit, when the paper's in-sample discriminator, just fitted to score
+            ``expert`` high, ranks the union's trusted part clearly *below* its supplementary part
+            (AUC < 0.4 and z < −3, :func:`~lightning_iswbc.functional.rank_auc`): the union's
+            trusted part is then not ``expert``, i.e. the trusted and supplementary sets are swapped
+            in ``make_union`` or in the callback's arguments. A correct run ranks them far above
+            (AUC 0.98–1.00 on MuJoCo with 50 trusted transitions). Cross-fitted estimators take
+            their trusted samples from the union itself, so no ranking can show a swap there:
+            ``make_union`` warns when the trusted set is the larger one.
 
     Example:
         >>> import torch, lightning as L
@@ -231,8 +243,9 @@ class DiscriminatorCallback(WeightingCallback):
             self._pretrained = True
             self._refresh_union_weights(pl_module)
         elif self._weights is None and self.sampler is not None:
-            # Joint schedule with resampling: the first epoch needs weights to draw by.
-            self._refresh_union_weights(pl_module)
+            # Joint schedule with resampling: the first epoch needs weights to draw by. The
+            # discriminator has not been fitted yet, so its ranking says nothing.
+            self._refresh_union_weights(pl_module, check_ranking=False)
 
     @override
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -322,8 +335,8 @@ class DiscriminatorCallback(WeightingCallback):
     def _union_logits(self, pl_module: pl.LightningModule) -> Tensor:
         return self._over_union(lambda b: self._logits(pl_module, b), self.inference_batch_size)
 
-    def _refresh_union_weights(self, pl_module: pl.LightningModule) -> None:
-        self._set_union_weights(self._postprocess(self._union_logits(pl_module)))
+    def _refresh_union_weights(self, pl_module: pl.LightningModule, check_ranking: bool = True) -> None:
+        self._set_union_weights(self._postprocess(self._union_logits(pl_module)), check_ranking=check_ranking)
 
     # ----------------------------------------------------------------- discriminator
     def _logits(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:
@@ -409,10 +422,14 @@ class DiscriminatorCallback(WeightingCallback):
             )
         n_e = self.union.num_expert
         if len(self.expert) != n_e:  # type: ignore[arg-type]
+            swapped = len(self.union) - n_e == len(self.expert)  # type: ignore[arg-type]
             raise ValueError(
                 f"the expert set has {len(self.expert)} samples but the union's expert part has {n_e}: "  # type: ignore[arg-type]
                 "cross-fitted estimators take the trusted samples from the union, so build it with "
                 "make_union(expert, supplementary) from the same expert set"
+                + (" (the union's *other* part has as many samples as the expert set: the trusted and supplementary "
+                   "sets look swapped; build the union as make_union(trusted, supplementary) and pass that same "
+                   "trusted set first to the callback)" if swapped else "")
             )
         return est
 
@@ -434,6 +451,12 @@ class DiscriminatorCallback(WeightingCallback):
         self._num_fits += 1
         self._pretrained = True
         self._last_metrics = {k: torch.tensor(v) for k, v in self.estimator.diagnostics.items()}
+        # No ranking check: a cross-fitted estimator's trusted samples *are* the union's expert part, so
+        # a swap need not flip the ranking (the true ratio d_E/d_U ranks any part E of the union at or
+        # above the rest; fully swapped digits runs gave AUC 0.30-0.67), while out of fold a small
+        # trusted set can rank below clean supplementary data in a correct run (AUC 0.33-0.45 on
+        # one-trajectory MuJoCo Hopper/Ant). Swaps are caught by make_union's size warning and the
+        # size check in _resolve_estimator.
         self._set_union_weights(self._postprocess(log_ratio))
 
     def _build_discriminator(self, pl_module: pl.LightningModule) -> Discriminator:

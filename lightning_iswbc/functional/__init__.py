@@ -19,6 +19,7 @@ from lightning_iswbc.functional.weights import (
     density_ratio_from_logits,
     effective_sample_size,
     importance_weights,
+    rank_auc,
     self_normalize,
     threshold_weights,
 )
@@ -38,6 +39,7 @@ __all__ = [
     "gradient_penalty_interpolates",
     "gradient_penalty_points",
     "importance_weights",
+    "rank_auc",
     "self_normalize",
     "threshold_weights",
     "weighted_nll",

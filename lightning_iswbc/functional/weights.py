@@ -37,6 +37,7 @@ __all__ = [
     "density_ratio_from_logits",
     "effective_sample_size",
     "importance_weights",
+    "rank_auc",
     "self_normalize",
     "threshold_weights",
 ]
@@ -141,6 +142,56 @@ def effective_sample_size(weights: Tensor) -> Tensor:
     if sq == 0:
         return torch.zeros((), dtype=torch.float64, device=w.device)
     return w.sum() ** 2 / sq
+
+
+def rank_auc(scores: Tensor, is_positive: Tensor) -> tuple[Tensor, Tensor]:
+    """How well ``scores`` rank the positive samples above the others: the AUC and its z-score.
+
+    The AUC is the probability that a random positive sample scores higher than a random
+    negative one, ties counting one half (the Mann–Whitney ``U / (n_pos · n_neg)``). The
+    z-score is ``(U − n_pos·n_neg/2) / σ`` with the tie-corrected normal-approximation
+    ``σ² = n_pos·n_neg/12 · (n + 1 − Σ(t³ − t) / (n(n − 1)))`` (``t``: sizes of the groups of
+    equal scores): how many standard deviations the ranking is from chance. ``|z| > 3`` is
+    not chance; a ranking that is only chance gives ``|z|`` of order 1 whatever the sizes.
+    The callbacks use it to tell whether the weights rank the union's trusted part below its
+    supplementary part (swapped arguments, see :class:`~lightning_iswbc.DiscriminatorCallback`).
+
+    Args:
+        scores: ``[n]`` per-sample scores (e.g. weights).
+        is_positive: ``[n]`` bool, the positive samples (e.g. the union's expert part).
+
+    Returns:
+        ``(auc, z)`` as float64 scalars; ``(0.5, 0.0)`` when either side is empty or every
+        score is equal.
+
+    Example:
+        >>> auc, z = rank_auc(torch.tensor([0.1, 0.2, 0.3, 0.3]), torch.tensor([False, False, True, True]))
+        >>> float(auc)
+        1.0
+        >>> float(rank_auc(torch.tensor([1.0, 2.0, 1.0, 2.0]), torch.tensor([True, True, False, False]))[0])
+        0.5
+    """
+    s = scores.detach().double().flatten().cpu()
+    pos = is_positive.detach().bool().flatten().cpu()
+    if s.shape != pos.shape:
+        raise ValueError(f"`scores` and `is_positive` should have the same length, got {len(s)} and {len(pos)}")
+    n, n_pos = len(s), int(pos.sum())
+    n_neg = n - n_pos
+    half, zero = torch.tensor(0.5, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64)
+    if n_pos == 0 or n_neg == 0:
+        return half, zero
+    sorted_s, order = torch.sort(s)
+    _, counts = torch.unique_consecutive(sorted_s, return_counts=True)
+    ends = torch.cumsum(counts, 0).double()
+    mid_rank = ends - (counts.double() - 1) / 2  # 1-based average rank of each group of ties
+    ranks = torch.empty(n, dtype=torch.float64)
+    ranks[order] = torch.repeat_interleave(mid_rank, counts)
+    u = ranks[pos].sum() - n_pos * (n_pos + 1) / 2
+    t = counts.double()
+    var = n_pos * n_neg / 12 * ((n + 1) - float((t**3 - t).sum()) / (n * (n - 1)))
+    auc = u / (n_pos * n_neg)
+    z = (u - n_pos * n_neg / 2) / math.sqrt(var) if var > 0 else zero
+    return auc, torch.as_tensor(z, dtype=torch.float64)
 
 
 def importance_weights(

@@ -90,6 +90,50 @@ def test_swapped_make_union_arguments_warn() -> None:
         make_union(supp, expert)
 
 
+SWAPPED = r"rank the union's trusted samples below its supplementary ones.*make_union\(trusted, supplementary\)"
+
+
+def fit_in_sample(expert, union, epochs: int = 1, **kw):  # type: ignore[no-untyped-def]
+    """The paper's in-sample discriminator, fitted before training (and refitted every epoch)."""
+    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator="paper", pretrain_steps=300,
+                               hidden_sizes=(32, 32), batch_size=64, refresh_every_n_epochs=1, **kw)  # fmt: skip
+    loader = DataLoader(union, batch_size=64, shuffle=True, collate_fn=batch_collate)
+    quiet_trainer(max_epochs=epochs, limit_train_batches=2, callbacks=[cb]).fit(TinyClassifier(), loader)
+    return cb
+
+
+def test_a_correct_union_does_not_warn_that_it_is_swapped(recwarn: pytest.WarningsRecorder) -> None:
+    expert, supp, bad = label_noise_problem()
+    cb = fit_in_sample(expert, make_union(expert, supp, is_corrupted=bad), schedule="pretrain")
+    assert cb.weight_metrics()["weights/auc_expert_vs_supplementary"] > 0.7
+    assert not [w for w in recwarn if "rank the union's trusted" in str(w.message)]
+
+
+def test_a_swapped_union_warns_once_per_fit_after_the_discriminator_fits() -> None:
+    expert, supp, _ = label_noise_problem()
+    with pytest.warns(UserWarning, match="larger than the supplementary"):
+        union = make_union(supp, expert)  # swapped; the callback is given the real trusted set
+    with pytest.warns(UserWarning, match=SWAPPED) as rec:
+        fit_in_sample(expert, union, epochs=3, schedule="refresh")  # three fits, one warning
+    assert len([w for w in rec if "rank the union's trusted" in str(w.message)]) == 1
+
+
+def test_the_supplementary_set_given_as_the_callbacks_expert_warns() -> None:
+    expert, supp, _ = label_noise_problem()
+    with pytest.warns(UserWarning, match=SWAPPED):
+        fit_in_sample(supp, make_union(expert, supp), schedule="pretrain")
+
+
+def test_a_swapped_union_with_a_cross_fitted_estimator_is_refused_by_name() -> None:
+    expert, supp, _ = label_noise_problem()
+    with pytest.warns(UserWarning, match="larger than the supplementary"):
+        union = make_union(supp, expert)
+    with pytest.raises(ValueError, match=r"sets look swapped; build the union as make_union\(trusted, supplementary\)"):
+        DiscriminatorCallback(expert, union, target_embedding="onehot")
+    with pytest.raises(ValueError, match="sets look swapped"):  # the union right, the callback given the other set
+        DiscriminatorCallback(supp, make_union(expert, supp), target_embedding="onehot")
+
+
 def test_a_loader_without_batch_collate_names_it() -> None:
     expert, supp, _ = label_noise_problem()
     union = make_union(expert, supp)

@@ -84,3 +84,26 @@ def test_importance_weights_all_zero_is_an_error_not_silence() -> None:
         F.importance_weights(torch.tensor([-5.0, -6.0]), clip_min=0.5)
     out = F.importance_weights(torch.tensor([-5.0, -6.0]), clip_min=0.5, normalize=True, require_nonzero=False)
     assert torch.equal(out, torch.zeros(2))
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_rank_auc_matches_mann_whitney(ties: bool) -> None:
+    stats = pytest.importorskip("scipy.stats")
+    g = torch.Generator().manual_seed(0)
+    pos = torch.rand(400, generator=g) < 0.15
+    s = torch.randint(0, 5, (400,), generator=g).double() if ties else torch.randn(400, generator=g, dtype=torch.float64)
+    s = s + 0.4 * pos
+    auc, z = F.rank_auc(s, pos)
+    ref = stats.mannwhitneyu(s[pos].numpy(), s[~pos].numpy(), method="asymptotic", use_continuity=False,
+                             alternative="greater")  # fmt: skip
+    assert float(auc) == pytest.approx(ref.statistic / (int(pos.sum()) * int((~pos).sum())), abs=1e-12)
+    assert float(z) == pytest.approx(stats.norm.isf(ref.pvalue), rel=1e-6)
+    flipped, zf = F.rank_auc(-s, pos)
+    assert float(flipped) == pytest.approx(1 - float(auc)) and float(zf) == pytest.approx(-float(z))
+
+
+def test_rank_auc_degenerate_inputs() -> None:
+    assert [float(v) for v in F.rank_auc(torch.ones(5), torch.tensor([1, 0, 0, 1, 0]).bool())] == [0.5, 0.0]
+    assert [float(v) for v in F.rank_auc(torch.arange(3.0), torch.zeros(3, dtype=torch.bool))] == [0.5, 0.0]
+    with pytest.raises(ValueError, match="same length"):
+        F.rank_auc(torch.arange(3.0), torch.zeros(2, dtype=torch.bool))
