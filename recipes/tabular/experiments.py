@@ -7,7 +7,9 @@ evaluated exactly by dynamic programming; only the data are random.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,10 +39,36 @@ from recipes.tabular.mdp import (
 )
 from recipes.tabular.theory import expert_style_mask
 
-__all__ = ["LEARNERS", "Setting", "bc_shape", "mixture_policy", "monte_carlo", "make_setting"]
+__all__ = [
+    "LEARNERS",
+    "Setting",
+    "bc_shape",
+    "bc_shape_cells",
+    "mixture_policy",
+    "monte_carlo",
+    "monte_carlo_cells",
+    "make_setting",
+]
 
 LEARNERS = ("BC", "NBCU", "ISW-BC d=0", "ISW-BC d>0")
 """Column names: ISW-BC with the linear discriminator at ``delta = 0`` and at the configured ``delta > 0``."""
+
+CellHook = Callable[[str], AbstractContextManager[object]]
+"""``cell(label)`` wraps the work of one cell (a progress bar's ``GridProgress.run``)."""
+
+
+def _no_hook(label: str) -> AbstractContextManager[object]:
+    return contextlib.nullcontext()
+
+
+def monte_carlo_cells(name: str, etas: Sequence[float], num_totals: Sequence[int]) -> list[str]:
+    """The labels of :func:`monte_carlo`'s cells, in the order it runs them."""
+    return [f"{name} eta={eta:g} N_tot={n}" for eta in etas for n in num_totals]
+
+
+def bc_shape_cells(sizes: Sequence[tuple[int, int]], num_experts: Sequence[int]) -> list[str]:
+    """The labels of :func:`bc_shape`'s cells, in the order it runs them."""
+    return [f"BC shape |S|={s} H={h} N_E={n}" for s, h in sizes for n in num_experts]
 
 
 @dataclass(frozen=True)
@@ -139,8 +167,11 @@ def monte_carlo(
     delta: float,
     seed: int = 0,
     l2: float = DEFAULT_L2,
+    cell: CellHook = _no_hook,
 ) -> list[dict[str, Any]]:
     """Mean imitation gap ``V(pi^E) - V(pi)`` per learner over ``replicates`` data sets.
+
+    Each ``(eta, N_tot)`` cell runs inside ``cell(label)``, ``label`` from :func:`monte_carlo_cells`.
 
     Returns:
         One row per ``(eta, N_tot)`` with, per learner, ``gap/<name>`` and ``se/<name>``
@@ -158,71 +189,81 @@ def monte_carlo(
     positive = expert_style_mask(occupancy(mdp, setting.expert), setting.expert)
     v_expert = evaluate(mdp, setting.expert)
     rows: list[dict[str, Any]] = []
+    labels = iter(monte_carlo_cells(setting.name, etas, num_totals))
     for i, eta in enumerate(etas):
         limit = v_expert - evaluate(mdp, setting.population_union_policy(eta))
         for j, num_total in enumerate(num_totals):
-            batch: list[list[np.ndarray]] = []
-            separated: list[bool] = []
-            n_expert: list[int] = []
-            prop2 = 0.0
-            for r in range(replicates):
-                data = setting.sample(eta, num_total, np.random.default_rng([seed, i, j, r]))
-                policies, p2, sep = _learn(data, features, delta, l2, positive)
-                batch.append(policies)
-                prop2 = max(prop2, p2)
-                separated += sep
-                n_expert.append(data.num_expert)
-            gaps = v_expert - evaluate_batch(mdp, np.asarray(batch).reshape(-1, *setting.expert.shape))
-            gaps = gaps.reshape(replicates, len(LEARNERS))
-            row: dict[str, Any] = {
-                "setting": setting.name,
-                "eta": float(eta),
-                "N_tot": int(num_total),
-                "N_E_mean": float(np.mean(n_expert)),
-                "ref/nbcu_limit": float(limit),
-            }
-            for k, name in enumerate(LEARNERS):
-                row[f"gap/{name}"] = float(gaps[:, k].mean())
-                row[f"se/{name}"] = float(gaps[:, k].std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0
-            row["check/prop2_max_abs"] = prop2
-            row["disc/margin_positive"] = float(np.mean(separated)) if separated else float("nan")
-            rows.append(row)
+            with cell(next(labels)):
+                batch: list[list[np.ndarray]] = []
+                separated: list[bool] = []
+                n_expert: list[int] = []
+                prop2 = 0.0
+                for r in range(replicates):
+                    data = setting.sample(eta, num_total, np.random.default_rng([seed, i, j, r]))
+                    policies, p2, sep = _learn(data, features, delta, l2, positive)
+                    batch.append(policies)
+                    prop2 = max(prop2, p2)
+                    separated += sep
+                    n_expert.append(data.num_expert)
+                gaps = v_expert - evaluate_batch(mdp, np.asarray(batch).reshape(-1, *setting.expert.shape))
+                gaps = gaps.reshape(replicates, len(LEARNERS))
+                row: dict[str, Any] = {
+                    "setting": setting.name,
+                    "eta": float(eta),
+                    "N_tot": int(num_total),
+                    "N_E_mean": float(np.mean(n_expert)),
+                    "ref/nbcu_limit": float(limit),
+                }
+                for k, name in enumerate(LEARNERS):
+                    row[f"gap/{name}"] = float(gaps[:, k].mean())
+                    row[f"se/{name}"] = float(gaps[:, k].std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0
+                row["check/prop2_max_abs"] = prop2
+                row["disc/margin_positive"] = float(np.mean(separated)) if separated else float("nan")
+                rows.append(row)
     return rows
 
 
 def bc_shape(
-    sizes: Sequence[tuple[int, int]], num_experts: Sequence[int], num_actions: int, replicates: int, seed: int = 0
+    sizes: Sequence[tuple[int, int]],
+    num_experts: Sequence[int],
+    num_actions: int,
+    replicates: int,
+    seed: int = 0,
+    cell: CellHook = _no_hook,
 ) -> list[dict[str, Any]]:
     """BC's gap on the cliff MDP against ``N_E`` for several ``(|S|, H)`` (Theorem 1).
 
-    All trajectories are expert ones (``eta = 1``), so ``|D^E| = N_E`` exactly.
+    All trajectories are expert ones (``eta = 1``), so ``|D^E| = N_E`` exactly. Each
+    ``(|S|, H, N_E)`` cell runs inside ``cell(label)``, ``label`` from :func:`bc_shape_cells`.
 
     Returns:
         Rows with ``gap``, ``se``, the bound ``min(H, 4|S|H^2 / (9 N_E))`` of Appendix C.1
         and ``gap_scaled = gap * N_E / (|S| H^2)``, which Theorem 1 says stays bounded.
     """
     rows: list[dict[str, Any]] = []
+    labels = iter(bc_shape_cells(sizes, num_experts))
     for i, (num_states, horizon) in enumerate(sizes):
         mdp = cliff_mdp(num_states, num_actions, horizon)
         expert = deterministic_policy(mdp, 0)
         v_expert = evaluate(mdp, expert)
         for j, n in enumerate(num_experts):
-            draws = (
-                sample_assumption1(mdp, expert, expert, 1.0, n, np.random.default_rng([seed, 7, i, j, r]))
-                for r in range(replicates)
-            )
-            policies = [bc_policy(data) for data in draws]
-            gaps = v_expert - evaluate_batch(mdp, np.asarray(policies))
-            gap = float(gaps.mean())
-            rows.append(
-                {
-                    "S": num_states,
-                    "H": horizon,
-                    "N_E": int(n),
-                    "gap": gap,
-                    "se": float(gaps.std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0,
-                    "bound": float(min(horizon, 4 * num_states * horizon**2 / (9 * n))),
-                    "gap_scaled": gap * n / (num_states * horizon**2),
-                }
-            )
+            with cell(next(labels)):
+                draws = (
+                    sample_assumption1(mdp, expert, expert, 1.0, n, np.random.default_rng([seed, 7, i, j, r]))
+                    for r in range(replicates)
+                )
+                policies = [bc_policy(data) for data in draws]
+                gaps = v_expert - evaluate_batch(mdp, np.asarray(policies))
+                gap = float(gaps.mean())
+                rows.append(
+                    {
+                        "S": num_states,
+                        "H": horizon,
+                        "N_E": int(n),
+                        "gap": gap,
+                        "se": float(gaps.std(ddof=1) / np.sqrt(replicates)) if replicates > 1 else 0.0,
+                        "bound": float(min(horizon, 4 * num_states * horizon**2 / (9 * n))),
+                        "gap_scaled": gap * n / (num_states * horizon**2),
+                    }
+                )
     return rows

@@ -2,32 +2,37 @@
 
     python -m recipes.tabular.run --out runs/tabular            # a few minutes on 2 cores
     python -m recipes.tabular.run --out runs/tabular --quick    # seconds, tiny sizes
+    python -m recipes.tabular.run --config runs/tabular/config.yaml --out runs/again   # the same run
 
 Writes into ``--out``: ``example1.csv``, ``monte_carlo.csv``, ``bc_shape.csv``,
-``results.md`` (all tables in Markdown) and ``gap_vs_n_prop1.png``,
-``gap_vs_n_poison.png``, ``nbcu_limit.png``, ``bc_shape.png``.
+``results.md`` (all tables in Markdown), ``config.yaml`` (every resolved field) and
+``gap_vs_n_prop1.png``, ``gap_vs_n_poison.png``, ``nbcu_limit.png``, ``bc_shape.png``.
+Every field of ``Config`` is a flag; ``--quick`` and ``--seeds N`` set several at once,
+and a field's own flag wins over them.
 """
 
 from __future__ import annotations
 
-import argparse
-import csv
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from recipes.tabular.experiments import LEARNERS, bc_shape, make_setting, monte_carlo
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.progress import GridProgress
+from recipes.common.results import markdown, write_csv, write_markdown
+from recipes.tabular.experiments import LEARNERS, bc_shape, bc_shape_cells, make_setting, monte_carlo, monte_carlo_cells
 from recipes.tabular.theory import example1, example1_rows
+
+SETTINGS = ("prop1", "poison")
 
 
 @dataclass(frozen=True)
 class Config:
-    """Every knob of the recipe.
+    """Every knob of the recipe (the defaults are the full run of recipes/tabular/README.md).
 
     Attributes:
-        out: output folder.
         seed: root seed; each data set uses ``default_rng([seed, ...])``.
         replicates: data sets per Monte Carlo cell.
         etas: expert fractions ``eta`` (Assumption 1 / 3).
@@ -45,7 +50,6 @@ class Config:
         shape_replicates: data sets per BC-shape cell.
     """
 
-    out: Path = Path("runs/tabular")
     seed: int = 0
     replicates: int = 200
     etas: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)
@@ -76,11 +80,17 @@ def quick(config: Config) -> Config:
     )
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+@dataclass(frozen=True)
+class Presets:
+    """Shorthands that set several :class:`Config` fields (a field's own flag wins over them).
+
+    Attributes:
+        quick: the tiny sizes of ``quick()``: every code path in seconds (for tests).
+        seeds: data sets per cell of both experiments: sets ``replicates`` and ``shape_replicates``.
+    """
+
+    quick: bool = False
+    seeds: int | None = None
 
 
 def _f(x: float, digits: int = 3) -> str:
@@ -88,17 +98,12 @@ def _f(x: float, digits: int = 3) -> str:
     return f"{round(x, digits) + 0.0:.{digits}f}"
 
 
-def _markdown(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
-
-
 def example1_table() -> str:
     """Example 1 (Appendix D.5): computed values beside the paper's."""
     rows = [
         [name, f"{ours:.4f}", f"{paper:.3f}", f"{ours - paper:+.4f}"] for name, ours, paper in example1_rows(example1())
     ]
-    return _markdown(["quantity", "computed", "paper", "difference"], rows)
+    return markdown(["quantity", "computed", "paper", "difference"], rows)
 
 
 def monte_carlo_table(rows: list[dict]) -> str:
@@ -117,7 +122,7 @@ def monte_carlo_table(rows: list[dict]) -> str:
         ]
         for r in rows
     ]
-    return _markdown(header, body)
+    return markdown(header, body)
 
 
 def bc_shape_table(rows: list[dict]) -> str:
@@ -133,7 +138,7 @@ def bc_shape_table(rows: list[dict]) -> str:
         ]
         for r in rows
     ]
-    return _markdown(["|S|", "H", "N_E", "BC gap", "min(H, 4|S|H²/(9N_E))", "gap·N_E/(|S|H²)"], body)
+    return markdown(["|S|", "H", "N_E", "BC gap", "min(H, 4|S|H²/(9N_E))", "gap·N_E/(|S|H²)"], body)
 
 
 def plot_gap_vs_n(rows: list[dict], setting: str, path: Path) -> None:
@@ -223,62 +228,66 @@ def plot_bc_shape(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def main(config: Config) -> dict[str, list[dict]]:
-    """Run everything, print the tables, write CSV / Markdown / PNG into ``config.out``."""
+def run(config: Config, out: Path, progress: bool = True) -> dict[str, list[dict]]:
+    """Run everything, print the tables, write CSV / Markdown / PNG into ``out``."""
     start = time.perf_counter()
-    config.out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     ex1 = example1_table()
     print("Example 1 (Appendix D.5), computed beside the paper:\n" + ex1 + "\n", flush=True)
-    _write_csv(
-        config.out / "example1.csv", [dict(quantity=n, computed=c, paper=p) for n, c, p in example1_rows(example1())]
-    )
+    write_csv(out / "example1.csv", [dict(quantity=n, computed=c, paper=p) for n, c, p in example1_rows(example1())])
 
+    cells = [c for name in SETTINGS for c in monte_carlo_cells(name, config.etas, config.num_totals)]
+    cells += bc_shape_cells(config.shape_sizes, config.shape_num_experts)
     rows = []
-    for name, actions in (("prop1", config.actions_prop1), ("poison", config.actions_poison)):
-        setting = make_setting(name, config.num_states, actions, config.horizon, config.eta_clean)
-        rows += monte_carlo(setting, config.etas, config.num_totals, config.replicates, config.delta, config.seed)
-    shape = bc_shape(
-        config.shape_sizes, config.shape_num_experts, config.actions_prop1, config.shape_replicates, config.seed
-    )
-    _write_csv(config.out / "monte_carlo.csv", rows)
-    _write_csv(config.out / "bc_shape.csv", shape)
+    with GridProgress(cells, enabled=progress, desc="cells") as grid:
+        for name, actions in zip(SETTINGS, (config.actions_prop1, config.actions_poison), strict=True):
+            setting = make_setting(name, config.num_states, actions, config.horizon, config.eta_clean)
+            rows += monte_carlo(setting, config.etas, config.num_totals, config.replicates, config.delta, config.seed,
+                                cell=grid.run)  # fmt: skip
+        shape = bc_shape(config.shape_sizes, config.shape_num_experts, config.actions_prop1, config.shape_replicates,
+                         config.seed, cell=grid.run)  # fmt: skip
+    write_csv(out / "monte_carlo.csv", rows)
+    write_csv(out / "bc_shape.csv", shape)
     mc, bc = monte_carlo_table(rows), bc_shape_table(shape)
     print("Monte Carlo imitation gaps (mean ± s.e.):\n" + mc + "\n")
     print("BC shape on the cliff MDP:\n" + bc + "\n")
 
-    plot_gap_vs_n(rows, "prop1", config.out / "gap_vs_n_prop1.png")
-    plot_gap_vs_n(rows, "poison", config.out / "gap_vs_n_poison.png")
-    plot_nbcu_limit(rows, config.out / "nbcu_limit.png")
-    plot_bc_shape(shape, config.out / "bc_shape.png")
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}
-    (config.out / "results.md").write_text(
-        f"# Tabular theory check\n\nConfig: `{settings}`\n\n## Example 1\n\n{ex1}\n\n"
-        f"## Monte Carlo\n\n{mc}\n\n## BC shape\n\n{bc}\n"
-    )
-    print(f"wrote {config.out} in {time.perf_counter() - start:.1f} s")
+    plot_gap_vs_n(rows, "prop1", out / "gap_vs_n_prop1.png")
+    plot_gap_vs_n(rows, "poison", out / "gap_vs_n_poison.png")
+    plot_nbcu_limit(rows, out / "nbcu_limit.png")
+    plot_bc_shape(shape, out / "bc_shape.png")
+    settings = {"out": str(out), **asdict(config)}
+    write_markdown(out / "results.md", f"# Tabular theory check\n\nConfig: `{settings}`\n\n## Example 1\n\n{ex1}\n\n"
+                                       f"## Monte Carlo\n\n{mc}\n\n## BC shape\n\n{bc}\n")  # fmt: skip
+    print(f"wrote {out} in {time.perf_counter() - start:.1f} s")
     return {"monte_carlo": rows, "bc_shape": shape}
 
 
-def parse_args(argv: list[str] | None = None) -> Config:
-    """Command line to :class:`Config`; raises ``SystemExit`` on bad flags."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Config.out, help="output folder")
-    parser.add_argument("--seed", type=int, default=Config.seed, help="root seed")
-    parser.add_argument("--seeds", type=int, default=None, help="data sets per Monte Carlo cell (default 200)")
-    parser.add_argument("--delta", type=float, default=Config.delta, help="threshold of Eq. (3) for ISW-BC d>0")
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, seconds (for tests)")
-    args = parser.parse_args(argv)
-    config = Config(out=args.out, seed=args.seed, delta=args.delta)
-    if args.quick:
-        config = quick(config)
-    if args.seeds is not None:
-        if args.seeds < 1:
-            parser.error(f"--seeds should be >= 1, got {args.seeds}")
-        config = replace(config, replicates=args.seeds, shape_replicates=args.seeds)
+def main(argv: list[str] | None = None) -> dict[str, list[dict]]:
+    """The command line (see the module docstring); writes ``<out>/config.yaml``, then :func:`run`."""
+    full, tiny = asdict(Config()), asdict(quick(Config()))
+    cli = CLI(__doc__)
+    cli.add(Config, presets=True, helps={k: f"(default {v}" + (f"; with --quick: {tiny[k]})" if tiny[k] != v else ")")
+                                         for k, v in full.items()})  # fmt: skip
+    cli.add(Presets)
+    cli.add(GridOptions, skip=("jobs", "verbose", "logger"), defaults={"out": "runs/tabular"})
+    args = cli.parse(argv)
+    presets, opts = args.make(Presets), args.make(GridOptions)
+    if presets.seeds is not None and presets.seeds < 1:
+        cli.error(f"--seeds should be >= 1, got {presets.seeds}")
+    config = quick(Config()) if presets.quick else Config()
+    if presets.seeds is not None:
+        config = replace(config, replicates=presets.seeds, shape_replicates=presets.seeds)
+    config = replace(config, **args.given(Config))
+    for name in ("replicates", "shape_replicates"):
+        if getattr(config, name) < 1:
+            cli.error(f"--{name.replace('_', '-')} should be >= 1, got {getattr(config, name)}")
     if config.delta < 0:
-        parser.error(f"--delta should be >= 0, got {config.delta}")
-    return config
+        cli.error(f"--delta should be >= 0, got {config.delta}")
+    out = Path(opts.out)
+    cli.save(out / "config.yaml", args, config)
+    return run(config, out, progress=opts.progress)
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main()

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from recipe_checks import assert_round_trip
 from scipy.optimize import minimize
 from scipy.special import log_softmax
 
@@ -306,3 +308,18 @@ def test_command_rejects_bad_flags(tmp_path: Path) -> None:
         timeout=60,
     )
     assert proc.returncode != 0 and "--seeds should be >= 1" in proc.stderr
+
+
+def test_config_round_trips_and_field_flags_win(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from recipes.tabular.run import main
+
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    tiny = ["--quick", "--seeds", "3", "--replicates", "2", "--etas", "0.5", "--num-totals", "5", "--no-progress"]
+    main([*tiny, "--shape-sizes", "[[3, 2]]", "--shape-num-experts", "2", "--out", str(tmp_path / "a")])
+    saved = yaml.safe_load((tmp_path / "a" / "config.yaml").read_text())
+    # --quick's sizes, --seeds for both experiments, and each field's own flag over both.
+    assert (saved["replicates"], saved["shape_replicates"], saved["horizon"]) == (2, 3, 3)
+    assert saved["etas"] == [0.5] and saved["shape_sizes"] == [[3, 2]] and saved["quick"] is True
+    assert_round_trip(main, tmp_path / "a", tmp_path / "b")
+    for name in ("example1.csv", "monte_carlo.csv", "bc_shape.csv"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name
