@@ -56,7 +56,7 @@ from recipes.atari.replay import STACK, ReplayData, SplitBatchSampler, load_sett
 from recipes.common.grid import run_single
 from recipes.common.loggers import finish, make_logger
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_cnn", "demodice", "dwbc", "oracle")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_cnn", "iswbc_xfit", "demodice", "dwbc", "oracle")
 SUITES = ("ale", "minatar")
 
 
@@ -102,6 +102,10 @@ class Config:
     """Lightning's progress bar for this run."""
     extra: dict = field(default_factory=dict)
     """Extra keyword arguments for the DemoDICE / DWBC callbacks."""
+    estimator: str = "factorised"
+    """``iswbc_xfit``: the cross-fitted ratio estimator on the flattened frames, with options as
+    ``make_estimator`` reads them (``factorised@steps=200@rounds=1``); the default is the library's
+    for discrete actions (classifier heads, label-noise channel)."""
 
 
 # --------------------------------------------------------------------------- network
@@ -215,6 +219,11 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
         return DiscriminatorCallback(
             data.expert, data.union, **common, discriminator=disc, schedule="joint", estimator="paper",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
+        )  # fmt: skip
+    if cfg.method == "iswbc_xfit":  # the callback's default estimator, fitted before training
+        return DiscriminatorCallback(
+            data.expert, data.union, input_key="obs", target_key="action", target_embedding="onehot",
+            num_classes=data.num_actions, estimator=cfg.estimator, clip_max=cfg.clip_max, seed=cfg.seed,
         )  # fmt: skip
     if cfg.method == "demodice":
         # Cost network and ν on the policy's features (shared backbone), as the paper extends
