@@ -638,6 +638,7 @@ class FactorisedClassifierRatio(RatioEstimator):
         self.select_below, self.clip, self.marginal_power = select_below, clip, marginal_power
         self.calibrate, self.channel = calibrate, channel
         self.channel_matrix: Tensor | None = None
+        self._label_counts: Tensor | None = None  # the union's label counts, read by the channel's first pass
         self.temperatures = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.marginal = CrossFitDiscriminator(use_target=False, **(marginal or {}))
         self.round_logloss: list[float] = []
@@ -734,7 +735,7 @@ class FactorisedClassifierRatio(RatioEstimator):
             "disc/temperature_expert": temps[kept],
         }
         if self.channel and self.channel_matrix is not None:
-            self.diagnostics["disc/channel_clean_fraction"] = self._clean_fraction(ctx)
+            self.diagnostics["disc/channel_clean_fraction"] = self._clean_fraction()
             self.diagnostics["disc/heldout_union_logloss"] = best_loss
         else:
             self.diagnostics["disc/temperature_union"] = t_u
@@ -770,6 +771,7 @@ class FactorisedClassifierRatio(RatioEstimator):
         lp, lp_in = torch.log_softmax(oof / t, -1), torch.log_softmax(inf / t, -1)
         log_t = fit_label_channel(lp, y).log()
         self.channel_matrix = log_t.exp().cpu()
+        self._label_counts = torch.bincount(y.cpu(), minlength=c)
 
         def ratio(lpx: Tensor) -> tuple[Tensor, Tensor]:
             noisy = torch.logsumexp(lpx + log_t[:, y].T, dim=1)  # log p_U(ỹ|x) under the channel
@@ -778,12 +780,12 @@ class FactorisedClassifierRatio(RatioEstimator):
         (logr, noisy), (in_logr, _) = ratio(lp), ratio(lp_in)
         return logr, in_logr, float(-noisy.mean()), losses[j], t
 
-    def _clean_fraction(self, ctx: FitContext) -> float:
+    def _clean_fraction(self) -> float:
         """The channel's estimate of the fraction of union labels that are the trusted labeller's:
-        ``Σ_y P(y) T[y, y]`` with ``P(y)`` the union's label frequencies."""
-        assert self.channel_matrix is not None
-        y = ctx.over_union(lambda b: _xy(ctx, b)[1].reshape(-1, 1).float(), ctx.inference_batch_size, 1).long().cpu()
-        freq = torch.bincount(y, minlength=len(self.channel_matrix)).float()
+        ``Σ_y P(y) T[y, y]`` with ``P(y)`` the union's label frequencies (counted in the channel's
+        own pass over the union, not read again)."""
+        assert self.channel_matrix is not None and self._label_counts is not None
+        freq = self._label_counts.float()
         return float((freq / freq.sum() * self.channel_matrix.diag()).sum())
 
     def state_dict(self) -> dict[str, Any]:
