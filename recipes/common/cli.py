@@ -43,7 +43,8 @@ class GridOptions:
     Attributes:
         out: output folder: per-run results, ``results.csv``, ``results.md``, ``config.yaml``, logs.
         jobs: runs at a time, one process each (1: in this process).
-        progress: one progress bar over the grid's runs (``--no-progress``: a line per finished run only).
+        progress: one progress bar over the grid's runs, showing how the last one ended (``--no-progress``,
+            or output that is not a terminal: a line per finished run instead).
         verbose: Lightning's own output for every run (its progress bar, banners and tips).
         logger: where every run's metrics go: ``csv``, ``tensorboard``, ``wandb`` (offline) or ``none``;
             under ``<out>/logs``.

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -112,7 +113,8 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
         fn: ``fn(*cell.args) -> row`` (a dict, JSON-able).
         out: output folder; results go to ``out/runs``.
         jobs: runs at a time, one ``spawn`` process each (1: in this process, no start-up cost).
-        progress: one bar over the runs (else only a line per finished run).
+        progress: one bar over the runs, which shows how the last one ended; a line per finished run
+            where stdout is not a terminal (a log file) or without the bar.
         verbose: Lightning's own output for every run.
         line: what to say about a finished run, after its label.
 
@@ -131,10 +133,17 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
     if todo:
         with GridProgress([c.label for c in todo], enabled=progress) as bar:
 
+            # On a terminal the bar says how the last run ended; a log file (or --no-progress) gets a line per run.
+            lines = not (progress and sys.stdout.isatty())
+
             def show(c: Cell, ok: bool, res: Any) -> None:
                 nonlocal failed
                 failed += not ok
-                bar.write(f"{c.label}: {line(res) if line else 'done'}" if ok else f"{c.label}: FAILED {res}")
+                said = f"{c.label}: {line(res) if line else 'done'}" if ok else f"{c.label}: FAILED {res}"
+                if lines or not ok:
+                    bar.write(said)
+                else:
+                    bar.last = said
 
             if jobs <= 1:
                 for c in todo:

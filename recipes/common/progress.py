@@ -72,6 +72,7 @@ class GridProgress:
         self.cells, self.enabled, self.desc = list(cells), enabled, desc
         self.done = 0
         self.bar: tqdm | None = None
+        self.last = ""  #: how the last finished run ended, shown after the current one
 
     def __enter__(self) -> GridProgress:
         self.bar = tqdm(total=len(self.cells), desc=self.desc, unit="run", disable=not self.enabled, dynamic_ncols=True,
@@ -86,7 +87,8 @@ class GridProgress:
     def run(self, cell: str) -> Iterator[None]:
         """Mark ``cell`` as the run in progress; it counts as done when the block ends."""
         if self.bar is not None:
-            self.bar.set_postfix_str(f"run {self.done + 1}/{len(self.cells)}: {cell}")
+            last = f" · last: {self.last}" if self.last else ""
+            self.bar.set_postfix_str(f"run {self.done + 1}/{len(self.cells)}: {cell}{last}")
         yield
         self.done += 1
         if self.bar is not None:

@@ -33,7 +33,7 @@ from recipes.common.progress import quiet_lightning
 from recipes.common.results import Stat, count, paper_column, summary, write_csv, write_markdown
 from recipes.mujoco.data import SETTINGS
 from recipes.mujoco.experts import ensure_minari
-from recipes.mujoco.train import METHODS, Config, run, run_name
+from recipes.mujoco.train import METHODS, OWN, Config, anchors, load_own, resolve, run, run_name
 
 COLUMNS = [
     "env",
@@ -209,8 +209,8 @@ def main(argv: list[str] | None = None) -> None:
         if m not in METHODS:
             cli.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
     for st in args.axis("settings"):
-        if st not in SETTINGS:
-            cli.error(f"unknown setting {st!r}; choose from {', '.join(SETTINGS)}")
+        if st not in (*SETTINGS, OWN, ""):
+            cli.error(f"unknown setting {st!r}; choose from {', '.join((*SETTINGS, OWN))}")
     if base.estimator:
         from lightning_iswbc.estimators import make_estimator
 
@@ -222,21 +222,38 @@ def main(argv: list[str] | None = None) -> None:
     cli.save(out / "config.yaml", args)
     # Datasets live with the results unless the user points Minari elsewhere.
     os.environ.setdefault("MINARI_DATASETS_PATH", str((out / "minari").absolute()))
-    cells = []
+    cells, skipped = [], set()
     for env in args.axis("envs"):
         for setting in args.axis("settings"):
+            try:  # your own files: checked (and the random return measured) once, before any run
+                first = resolve(replace(base, env=env, setting=setting))
+                if first.setting == OWN:
+                    load_own(first)
+                    expert_return, random_return = anchors(first)
+                    first = replace(first, expert_return=expert_return, random_return=random_return)
+            except (ValueError, FileNotFoundError, KeyError) as err:
+                cli.error(str(err))
             # Seed-major: a grid stopped half-way has every method on the first seeds.
             for seed in args.axis("seeds"):
                 for method in args.axis("methods"):
-                    if (setting, method) in NOT_APPLICABLE:
+                    why = ""
+                    if (first.setting, method) in NOT_APPLICABLE:
+                        why = "no corruption is known there"
+                    elif method == "oracle" and first.setting == OWN and not first.corrupted_mask:
+                        why = "the oracle needs to know the corrupted transitions: --corrupted-mask FILE"
+                    if why:
+                        skipped.add(f"skipped: {method} on {env} {first.setting} ({why})")
                         continue
-                    c = replace(base, env=env, setting=setting, method=method, seed=seed)
+                    c = replace(first, method=method, seed=seed)
                     settings = {k: v for k, v in asdict(c).items() if k != "threads"}
-                    cells.append(Cell(run_name(c), f"{env} {setting} {method} s{seed}",
+                    cells.append(Cell(run_name(c), f"{env} {c.setting} {method} s{seed}",
                                       (c, False, opts.logger, str(out / "logs")), settings))  # fmt: skip
-    if pending(cells, out):
+    for note in sorted(skipped):
+        print(note)
+    todo = pending(cells, out)
+    if todo:
         with quiet_lightning(opts.verbose):
-            for env in args.axis("envs"):  # once, before the workers race for it
+            for env in sorted({c.args[0].env for c in todo if c.args[0].setting != OWN}):  # once, before the workers race
                 ensure_minari(env, expert_dir=base.expert_dir)
     results, failed = run_grid(cells, run, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose, line=_line)
     print(report(out, results))

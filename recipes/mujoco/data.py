@@ -18,6 +18,9 @@ expert source, ``mujoco/hopper/simple-v0`` as a random-ish source):
   (SAC's replay buffer, ``recipes.mujoco.experts.write_replay``), up to
   ``max_replay`` transitions; nothing is flagged (no corruption is known, so there is no
   oracle).
+- ``own`` (:func:`make_own`): your own two sources, a D4RL-style HDF5 file or a Minari
+  dataset ID each, used as they are; an optional mask flags the corrupted supplementary
+  transitions (then the oracle applies).
 
 Scarce expert data (calibration): the single expert trajectory is subsampled every
 ``subsample``-th step (GAIL's protocol; default 20 → 50 of 1000 transitions), because a
@@ -101,10 +104,11 @@ def load_minari(dataset_id: str) -> list[Trajectory]:
     import minari
 
     root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
-    out = []
+    out, rows = [], 0
     try:
         for ep in minari.load_dataset(dataset_id).iterate_episodes():  # converted one at a time: no second copy
             o = np.asarray(ep.observations, dtype=np.float32)
+            n = len(ep.actions)
             out.append(
                 {
                     "obs": o[:-1],
@@ -112,8 +116,10 @@ def load_minari(dataset_id: str) -> list[Trajectory]:
                     "action": np.asarray(ep.actions, dtype=np.float32),
                     "reward": np.asarray(ep.rewards, dtype=np.float32),
                     "terminal": np.asarray(ep.terminations, dtype=np.bool_),
+                    "row": np.arange(rows, rows + n),  # the transition's place in the dataset, episode by episode
                 }
             )
+            rows += n
     except FileNotFoundError:
         raise FileNotFoundError(
             f"the Minari dataset {dataset_id!r} is not in MINARI_DATASETS_PATH ({root}): download it with "
@@ -193,7 +199,7 @@ def load_hdf5(path: str | Path) -> list[Trajectory]:
         raise ValueError(f"{path} holds no transitions")
     if obs.ndim != 2 or act.ndim != 2:
         raise ValueError(f"{path}: observations and actions should be 2-D [n, dim], got {obs.shape} and {act.shape}")
-    cols = {"obs": obs, "action": act, "reward": rew, "terminal": term}
+    cols = {"obs": obs, "action": act, "reward": rew, "terminal": term, "row": np.arange(len(obs))}
     if nxt is not None:
         return split_episodes(cols | {"next_obs": nxt}, term | tout)
     out = []
@@ -231,6 +237,8 @@ class OfflineData:
         is_corrupted: bool flags over the supplementary samples.
         obs_mean: supplementary state mean (apply to the environment's states too).
         obs_std: supplementary state std + 1e-3.
+        action_low / action_high: the environment's action box, where it is not [-1, 1]: the
+            actions here are rescaled to [-1, 1] and the policy scales its own back.
     """
 
     expert: dict[str, Tensor]
@@ -238,6 +246,8 @@ class OfflineData:
     is_corrupted: Tensor
     obs_mean: np.ndarray
     obs_std: np.ndarray
+    action_low: np.ndarray | None = None
+    action_high: np.ndarray | None = None
 
     def oracle_expert(self) -> dict[str, Tensor]:
         """Expert data plus the clean part of the supplementary data (the oracle's set)."""
@@ -306,6 +316,86 @@ def make_setting(
     s_obs = np.concatenate([t["obs"] for t in supp])
     mean, std = s_obs.mean(0), s_obs.std(0) + 1e-3
     flags = torch.as_tensor(np.concatenate([np.full(len(t["reward"]), b) for t, b in zip(supp, bad)]))
+    return OfflineData(_tensors(expert, mean, std), _tensors(supp, mean, std), flags, mean, std)
+
+
+# ----------------------------------------------------------------------------- your own data
+def load_source(src: str) -> list[Trajectory]:
+    """Trajectories of ``src``: a D4RL-style ``.hdf5``/``.h5`` file (or any existing file), else a
+    Minari dataset ID. Each trajectory carries ``row``, its transitions' places in the source."""
+    if src.endswith((".hdf5", ".h5")) or Path(src).is_file():
+        return load_hdf5(src)
+    return load_minari(src)
+
+
+def source_rows(src: str, trajs: list[Trajectory]) -> int:
+    """How many transitions ``src`` holds: an HDF5 file's rows (some of which ``load_hdf5`` may
+    drop), a Minari dataset's transitions."""
+    if src.endswith((".hdf5", ".h5")) or Path(src).is_file():
+        import h5py
+
+        with h5py.File(src, "r") as f:
+            return len(f["observations"])
+    return int(sum(len(t["reward"]) for t in trajs))
+
+
+def load_mask(path: str | Path, n_rows: int, what: str) -> np.ndarray:
+    """A corruption mask: one 0/1 (or true/false) per transition of ``what``, in its order.
+
+    ``.npy`` (a bool or integer array), else text with one value per line (``np.loadtxt``).
+
+    Raises:
+        FileNotFoundError, ValueError: a missing file, another length than ``n_rows``, values other than 0/1.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no corruption mask at {path}")
+    try:
+        raw = np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path, dtype=str, ndmin=1)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path} is not a readable mask (.npy, or text with one 0/1 per line): {err}") from err
+    raw = np.asarray(raw).reshape(-1)
+    if raw.dtype.kind in "US":
+        lookup = {"0": False, "1": True, "false": False, "true": True}
+        bad = sorted({str(v) for v in raw if str(v).lower() not in lookup})
+        if bad:
+            raise ValueError(f"{path}: a mask holds 0/1 or true/false, one per transition; found {bad[:5]}")
+        mask = np.array([lookup[str(v).lower()] for v in raw], dtype=bool)
+    elif raw.dtype.kind in "biuf" and np.isin(raw, (0, 1)).all():
+        mask = raw.astype(bool)
+    else:
+        raise ValueError(f"{path}: a mask holds 0/1 or true/false, one per transition; found values {np.unique(raw)[:5]}")
+    if len(mask) != n_rows:
+        raise ValueError(f"{path} has {len(mask)} entries but {what} holds {n_rows} transitions: "
+                         "the mask needs one entry per transition, in the file's order")  # fmt: skip
+    return mask
+
+
+def make_own(
+    expert_trajs: list[Trajectory],
+    supplementary_trajs: list[Trajectory],
+    corrupted: np.ndarray | None = None,
+    subsample: int = 1,
+) -> OfflineData:
+    """Setting ``own``: your expert trajectories (every ``subsample``-th step of each) as the
+    expert data and your supplementary trajectories, as they are, as the supplementary data.
+
+    Args:
+        expert_trajs / supplementary_trajs: e.g. from :func:`load_source`.
+        corrupted: optional flags over the supplementary source's transitions (indexed by each
+            trajectory's ``row``; see :func:`load_mask`): enables the oracle and the weights' AUCs.
+        subsample: keep every n-th step of each expert trajectory.
+    """
+    if subsample < 1:
+        raise ValueError(f"`subsample` should be >= 1, got {subsample}")
+    expert = [_with_flags({k: v[::subsample] for k, v in t.items()}) for t in expert_trajs]
+    supp = [_with_flags(t) for t in supplementary_trajs]
+    if not expert or not supp:
+        raise ValueError("own data needs at least one expert and one supplementary transition")
+    s_obs = np.concatenate([t["obs"] for t in supp])
+    mean, std = s_obs.mean(0), s_obs.std(0) + 1e-3
+    rows = np.concatenate([t.get("row", np.zeros(len(t["reward"]), int)) for t in supp])
+    flags = torch.as_tensor(corrupted[rows] if corrupted is not None else np.zeros(len(rows), bool))
     return OfflineData(_tensors(expert, mean, std), _tensors(supp, mean, std), flags, mean, std)
 
 

@@ -81,6 +81,8 @@ class PolicyModule(L.LightningModule):
         lr: Adam learning rate.
         weight_decay: Adam weight decay.
         hidden: hidden layer widths.
+        action_low / action_high: the environment's action box when it is not [-1, 1] (the
+            training actions are then rescaled to [-1, 1]; :meth:`act` maps back).
     """
 
     def __init__(
@@ -92,6 +94,8 @@ class PolicyModule(L.LightningModule):
         lr: float = 3e-4,
         weight_decay: float = 0.0,
         hidden: Sequence[int] = (256, 256),
+        action_low: np.ndarray | None = None,
+        action_high: np.ndarray | None = None,
     ) -> None:
         super().__init__()
         self.policy = TanhGaussian(obs_dim, act_dim, hidden)
@@ -100,6 +104,11 @@ class PolicyModule(L.LightningModule):
             "obs_mean", torch.as_tensor(np.zeros(obs_dim) if obs_mean is None else obs_mean, dtype=torch.float32)
         )
         self.register_buffer("obs_std", torch.as_tensor(np.ones(obs_dim) if obs_std is None else obs_std, dtype=torch.float32))
+        self.rescaled = action_low is not None or action_high is not None
+        low = -np.ones(act_dim) if action_low is None else action_low
+        high = np.ones(act_dim) if action_high is None else action_high
+        self.register_buffer("action_low", torch.as_tensor(low, dtype=torch.float32))
+        self.register_buffer("action_high", torch.as_tensor(high, dtype=torch.float32))
 
     def log_prob(self, batch: Mapping[str, Any]) -> Tensor:
         """Per-sample log-likelihood of the batch's actions (DWBC reads it)."""
@@ -127,7 +136,10 @@ class PolicyModule(L.LightningModule):
     def act(self, raw_obs: np.ndarray) -> np.ndarray:
         """Deterministic actions for raw (unnormalised) states ``[n, d]``."""
         x = (torch.as_tensor(raw_obs, dtype=torch.float32, device=self.device) - self.obs_mean) / self.obs_std
-        return self.policy.act(x).cpu().numpy()
+        unit = self.policy.act(x)  # in [-1, 1]
+        if self.rescaled:
+            unit = self.action_low + (unit + 1) * 0.5 * (self.action_high - self.action_low)
+        return unit.cpu().numpy()
 
 
 def evaluate(env_id: str, act, n_episodes: int, seed: int, stats: dict[str, float] | None = None) -> np.ndarray:

@@ -21,11 +21,12 @@ Run one by hand (``--help`` lists every field of :class:`Config`; the run's JSON
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import lightning as L
 import numpy as np
 import torch
@@ -41,11 +42,23 @@ from lightning_iswbc import (
 )
 from recipes.common.grid import run_single
 from recipes.common.loggers import finish, make_logger
-from recipes.mujoco.data import OfflineData, load_hdf5, load_minari, make_setting
-from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert
+from recipes.mujoco.data import (
+    OfflineData,
+    load_hdf5,
+    load_mask,
+    load_minari,
+    load_source,
+    make_own,
+    make_setting,
+    random_policy,
+    returns,
+    source_rows,
+)
+from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert, rollout_returns
 from recipes.mujoco.policy import EvalCallback, PolicyModule
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_xfit", "oracle", "demodice", "dwbc")
+OWN = "own"  # the setting of your own expert and supplementary files
 
 
 @dataclass
@@ -53,8 +66,11 @@ class Config:
     """Everything one run depends on.
 
     Attributes:
-        env: Gymnasium MuJoCo task, e.g. ``Hopper-v5``.
-        setting: ``noisy_expert``, ``expert_random`` or ``expert``.
+        env: Gymnasium task with box states and actions, e.g. ``Hopper-v5`` (any task with your own
+            ``expert``/``supplementary`` files; ours need a committed expert).
+        setting: ``noisy_expert``, ``expert_random``, ``full_replay`` or ``expert``, built from our
+            experts; ``own`` (your ``expert`` and ``supplementary`` files). Empty: ``own`` when
+            those files are given, else ``noisy_expert``.
         method: one of :data:`METHODS`.
         seed: seed of the networks, the data corruption and the batches.
         steps: policy gradient steps.
@@ -64,7 +80,8 @@ class Config:
         eval_every: training steps between evaluations.
         eval_episodes: episodes per evaluation (seeded 2021 + i, the same every time).
         final_evals: the final score is the mean of the last this many evaluations.
-        subsample: keep every n-th step of the single expert trajectory (GAIL protocol).
+        subsample: keep every n-th step of the expert trajectory (GAIL protocol). 0: 20 for our
+            generated settings (the calibration in the README), 1 (everything) for your own files.
         gp_coef: ISW-BC's interpolate gradient penalty coefficient (published code: 1).
         data: ``minari`` (our generated datasets, or public ones by ID with
             ``expert_source``/``random_source``) or a path prefix ``X`` with ``X_expert.hdf5``
@@ -77,6 +94,16 @@ class Config:
         max_replay: ``full_replay`` keeps the first this many transitions.
         expert_dir: folder of the expert ``.npz`` files (normalised score anchors).
         threads: torch threads of this process.
+        expert: your own expert data: a D4RL-style ``.hdf5`` file or a Minari dataset ID (setting
+            ``own``; all of it is expert data).
+        supplementary: your own supplementary data, the same formats, used as it is.
+        corrupted_mask: optional: which supplementary transitions are corrupted, one 0/1 per
+            transition in the file's order (``.npy``, or text with one value per line). Gives the
+            oracle and the weights' clean-vs-corrupted AUC; the other methods never read it.
+        expert_return: the return that scores 100% (normalised score). Default: our expert's
+            measured return, or with your own files the mean return of the ``expert`` file's episodes.
+        random_return: the return that scores 0%. Default: our measured random return, or with your
+            own files the uniform-random policy's, measured over 10 episodes before training.
         estimator: ``iswbc_xfit`` only: the ratio estimator with its options, as
             ``make_estimator`` reads them (``conditional@marginal_power=0.5``); empty for the
             callback's default.
@@ -84,7 +111,7 @@ class Config:
     """
 
     env: str = "Hopper-v5"
-    setting: str = "noisy_expert"
+    setting: str = ""
     method: str = "iswbc"
     seed: int = 0
     steps: int = 20_000
@@ -93,7 +120,7 @@ class Config:
     eval_every: int = 5_000
     eval_episodes: int = 10
     final_evals: int = 3
-    subsample: int = 20
+    subsample: int = 0
     gp_coef: float = 1.0
     data: str = "minari"
     expert_source: str = ""
@@ -102,12 +129,107 @@ class Config:
     max_replay: int = 1_000_000
     expert_dir: str = str(EXPERT_DIR)
     threads: int = 1
+    expert: str = ""
+    supplementary: str = ""
+    corrupted_mask: str = ""
+    expert_return: float | None = None
+    random_return: float | None = None
     estimator: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def resolve(cfg: Config) -> Config:
+    """``cfg`` with its automatic fields filled in (``setting``, ``subsample``), after checking that
+    its data arguments go together; every run and grid cell goes through it first.
+
+    Raises:
+        ValueError: with what to pass instead.
+    """
+    own = bool(cfg.expert or cfg.supplementary)
+    if own:
+        if not (cfg.expert and cfg.supplementary):
+            given, missing = ("expert", "supplementary") if cfg.expert else ("supplementary", "expert")
+            raise ValueError(f"your own data needs both --expert FILE and --supplementary FILE; got --{given} only "
+                             f"(add --{missing})")  # fmt: skip
+        if cfg.setting not in ("", OWN):
+            raise ValueError(f"--setting {cfg.setting} builds its data from our experts, but --expert/--supplementary "
+                             "give your own: leave --setting out (or pass --setting own)")  # fmt: skip
+        if cfg.data != "minari" or cfg.expert_source or cfg.random_source or cfg.replay_source:
+            raise ValueError("--data, --expert-source, --random-source and --replay-source build our settings; "
+                             "with --expert/--supplementary leave them out")  # fmt: skip
+    elif cfg.setting == OWN:
+        raise ValueError("setting 'own' trains on your files: pass --expert FILE --supplementary FILE")
+    elif cfg.corrupted_mask:
+        raise ValueError("--corrupted-mask flags transitions of your --supplementary file; pass that file too")
+    setting = cfg.setting or (OWN if own else "noisy_expert")
+    return replace(cfg, setting=setting, subsample=cfg.subsample or (1 if own else 20))
+
+
+def _env_spaces(env_id: str) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as err:
+        raise ValueError(f"cannot make the Gymnasium task {env_id!r} ({err}); pass --env with a registered ID") from err
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+    if not (isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)):
+        raise ValueError(f"{env_id}: this recipe's policy needs box states and actions, the task has "
+                         f"{obs_space} and {act_space}")  # fmt: skip
+    return obs_space, act_space
+
+
+def load_own(cfg: Config) -> OfflineData:
+    """Setting ``own``: your files, checked against the task before anything trains."""
+    obs_space, act_space = _env_spaces(cfg.env)
+    expert, supp = load_source(cfg.expert), load_source(cfg.supplementary)
+    mask = None
+    if cfg.corrupted_mask:
+        mask = load_mask(cfg.corrupted_mask, source_rows(cfg.supplementary, supp), cfg.supplementary)
+    low, high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
+    unit = bool(np.allclose(low, -1) and np.allclose(high, 1))
+    for src, trajs in ((cfg.expert, expert), (cfg.supplementary, supp)):
+        obs, act = (np.concatenate([t[k] for t in trajs]) for k in ("obs", "action"))
+        if obs.shape[1:] != obs_space.shape or act.shape[1:] != act_space.shape:
+            raise ValueError(f"{src}: states {obs.shape[1:]} and actions {act.shape[1:]} per transition, but {cfg.env} has "
+                             f"{obs_space.shape} and {act_space.shape}: is --env the task these data came from?")  # fmt: skip
+        slack = 1e-3 * (high - low)
+        if (act < low - slack).any() or (act > high + slack).any():
+            raise ValueError(f"{src}: actions lie outside {cfg.env}'s action box [{low.min():g}, {high.max():g}] "
+                             f"(range {act.min():g} .. {act.max():g}); the tanh policy acts only inside it")  # fmt: skip
+        if not unit:
+            for t in trajs:  # to [-1, 1], where the tanh policy lives; PolicyModule.act maps back
+                t["action"] = (2 * (np.clip(t["action"], low, high) - low) / (high - low) - 1).astype(np.float32)
+    data = make_own(expert, supp, mask, subsample=cfg.subsample)
+    if not unit:
+        data.action_low, data.action_high = low, high
+    return data
+
+
+def anchors(cfg: Config) -> tuple[float, float]:
+    """``(expert_return, random_return)`` of the normalised score (see :class:`Config`), found or
+    measured before training, so that a missing anchor stops the run at its start."""
+    cfg = resolve(cfg)
+    expert, rand = cfg.expert_return, cfg.random_return
+    if cfg.setting == OWN:
+        if expert is None:
+            expert = float(returns(load_source(cfg.expert)).mean())
+        if rand is None:
+            rand = float(rollout_returns(cfg.env, random_policy(cfg.env, 1000), 10, 1000).mean())
+    elif expert is None or rand is None:
+        ours = load_expert(cfg.env, cfg.expert_dir)
+        expert = ours.mean_return if expert is None else expert
+        rand = ours.random_return if rand is None else rand
+    if not np.isfinite([expert, rand]).all() or expert == rand:
+        raise ValueError(f"the normalised score needs two different, finite returns; got expert {expert} and random "
+                         f"{rand}: pass --expert-return R --random-return R")  # fmt: skip
+    return float(expert), float(rand)
+
+
 def load_data(cfg: Config) -> OfflineData:
     """The run's tensors, built from Minari datasets or D4RL-style HDF5 files."""
+    cfg = resolve(cfg)
+    if cfg.setting == OWN:
+        return load_own(cfg)
     if cfg.data == "minari":
         eid, rid = cfg.expert_source, cfg.random_source
         if not (eid and rid):
@@ -142,7 +264,8 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
     if cfg.method not in METHODS:
         raise ValueError(f"`method` should be one of {METHODS}, got {cfg.method!r}")
     obs_dim, act_dim = data.expert["obs"].shape[1], data.expert["action"].shape[1]
-    module = PolicyModule(obs_dim, act_dim, data.obs_mean, data.obs_std, lr=cfg.lr)
+    module = PolicyModule(obs_dim, act_dim, data.obs_mean, data.obs_std, lr=cfg.lr, action_low=data.action_low,
+                          action_high=data.action_high)  # fmt: skip
     callbacks: list[L.Callback] = []
     if cfg.method == "bc":
         train_set = TensorDictDataset(data.expert)
@@ -185,6 +308,7 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
 
 def run_name(cfg: Config) -> str:
     """``<env>_<setting>_<method>_s<seed>``: the run's result file and its logger's version."""
+    cfg = resolve(cfg)
     return f"{cfg.env}_{cfg.setting}_{cfg.method}_s{cfg.seed}"
 
 
@@ -195,8 +319,10 @@ def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str 
     policy's ``train/nll``, every ``eval/return`` and, at the end, the final scores and the weight
     histogram, under ``log_dir/mujoco/<run_name>``."""
     torch.set_num_threads(cfg.threads)
+    cfg = resolve(cfg)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     data = load_data(cfg)
+    expert_return, random_return = anchors(cfg)  # before training: a missing anchor costs nothing
     module, loader, callbacks = build(cfg, data)
     evaluator = EvalCallback(cfg.env, cfg.eval_every, cfg.eval_episodes)
     log = make_logger(logger, log_dir, name="mujoco", version=run_name(cfg))
@@ -215,10 +341,9 @@ def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str 
     trainer.fit(module, loader)
     wall = time.perf_counter() - t0
     eval_time = getattr(evaluator, "eval_seconds", 0.0)
-    expert = load_expert(cfg.env, cfg.expert_dir)
     final = float(np.mean([r for _, r, _ in evaluator.history[-cfg.final_evals :]]))
     last_stats = evaluator.stats[-cfg.final_evals :]
-    norm = (final - expert.random_return) / (expert.mean_return - expert.random_return)
+    norm = (final - random_return) / (expert_return - random_return)
     out: dict[str, Any] = {
         "env": cfg.env,
         "setting": cfg.setting,
@@ -227,6 +352,8 @@ def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str 
         "steps": cfg.steps,
         "return": final,
         "normalized_score": norm,
+        "expert_return": expert_return,
+        "random_return": random_return,
         "wall_s": wall,
         "train_steps_per_s": cfg.steps / max(wall - eval_time, 1e-9),
         "n_expert": len(data.expert["obs"]),

@@ -374,3 +374,147 @@ def test_train_command_logs_and_its_config_round_trips(tiny_env, tmp_path, monke
                   ["train/nll", "eval/return", "weights/ess", "final/return"])  # fmt: skip
     if logger == "csv":
         assert_round_trip(main, tmp_path / "a", tmp_path / "b")
+
+
+# ----------------------------------------------------------------------------- your own data
+def _own_files(folder: Path, obs_dim: int = 11, act_dim: int = 3, high: float = 1.0, old_layout: bool = False) -> None:
+    """``my_expert.hdf5``, ``my_mixed.hdf5`` and ``my_mixed_mask.npy`` (the README's example names):
+    random D4RL-style data of a task's shapes, the mixed file's second half flagged corrupted."""
+    pytest.importorskip("h5py")
+    import h5py
+
+    rng = np.random.default_rng(0)
+
+    def traj(n: int, terminal: bool) -> dict[str, np.ndarray]:
+        obs = rng.normal(0, 1, (n + 1, obs_dim)).astype(np.float32)
+        return {"obs": obs[:-1], "next_obs": obs[1:], "action": rng.uniform(-high, high, (n, act_dim)).astype(np.float32),
+                "reward": rng.normal(1, 0.1, n).astype(np.float32), "terminal": np.arange(n) == n - 1 if terminal else
+                np.zeros(n, bool)}  # fmt: skip
+
+    folder.mkdir(parents=True, exist_ok=True)
+    to_hdf5(folder / "my_expert.hdf5", [traj(30, False), traj(30, False)])
+    to_hdf5(folder / "my_mixed.hdf5", [traj(30, True), traj(30, False), traj(30, True), traj(30, False)])
+    if old_layout:
+        with h5py.File(folder / "my_mixed.hdf5", "a") as f:
+            del f["next_observations"]
+    np.save(folder / "my_mixed_mask.npy", np.arange(120) >= 60)
+
+
+def _readme_commands(marker: str) -> list[list[str]]:
+    """The bash commands of recipes/mujoco/README.md that contain ``marker``, split into arguments."""
+    import shlex
+
+    text = (ROOT / "recipes" / "mujoco" / "README.md").read_text().replace("\\\n", " ")
+    return [shlex.split(line.split("#")[0])[3:] for line in text.splitlines() if line.startswith("python -m") and marker in line]
+
+
+TINY_OWN = ["--steps", "20", "--eval-every", "10", "--eval-episodes", "1", "--final-evals", "1", "--batch-size", "32",
+            "--estimator", "conditional@steps=10@folds=2@hidden_sizes=8@batch_size=16", "--logger", "none"]  # fmt: skip
+
+
+def test_own_data_train_command_of_the_readme(tmp_path, monkeypatch):
+    from recipes.mujoco.train import main
+
+    _own_files(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    (cmd,) = [c for c in _readme_commands("--supplementary") if "--env" in c]
+    res = main([*cmd, *TINY_OWN, "--out", str(tmp_path / "out")])
+    assert res["setting"] == "own" and res["n_expert"] == 60 and res["n_supplementary"] == 120
+    assert (res["expert_return"], res["random_return"]) == (3000.0, 16.0)
+    assert res["normalized_score"] == pytest.approx((res["return"] - 16) / (3000 - 16))
+    assert len(res["weights"]["corrupted"]) == 60 and np.isfinite(res["weights_auc_clean_vs_corrupted"])
+    assert (tmp_path / "out" / "Hopper-v5_own_iswbc_xfit_s0.json").exists()
+
+
+def test_own_data_benchmark_command_of_the_readme(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("matplotlib")
+    from recipes.mujoco.benchmark import main
+
+    _own_files(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    (cmd,) = [c for c in _readme_commands("--supplementary") if "--envs" in c]
+    main([*cmd, *TINY_OWN, "--seeds", "0", "--methods", "bc,oracle", "--no-progress", "--out", "grid"])
+    rows = list(csv.DictReader((tmp_path / "grid" / "results.csv").open()))
+    assert sorted((r["setting"], r["method"]) for r in rows) == [("own", "bc"), ("own", "oracle")]
+    assert "| Hopper-v5 | own | 20 | oracle |" in (tmp_path / "grid" / "results.md").read_text()
+    # Without a mask the oracle has nothing to leave out: skipped, said why; the random return is
+    # measured once, before any run.
+    nomask = [a for a in cmd if "mask" not in a]
+    main([*nomask, *TINY_OWN, "--random-return", "0", "--seeds", "0", "--methods", "bc,oracle", "--out", "grid2"])
+    out = capsys.readouterr().out
+    assert "skipped: oracle on Hopper-v5 own (the oracle needs to know the corrupted transitions" in out
+    assert [r["method"] for r in csv.DictReader((tmp_path / "grid2" / "results.csv").open())] == ["bc"]
+
+
+def test_own_data_is_checked_before_training(tmp_path):
+    from recipes.mujoco.train import Config, load_data, resolve
+
+    _own_files(tmp_path)
+    e, s, m = (str(tmp_path / f) for f in ("my_expert.hdf5", "my_mixed.hdf5", "my_mixed_mask.npy"))
+    with pytest.raises(ValueError, match="needs both --expert FILE and --supplementary FILE; got --expert only"):
+        resolve(Config(expert=e))
+    with pytest.raises(ValueError, match="--setting expert_random builds its data from our experts"):
+        resolve(Config(expert=e, supplementary=s, setting="expert_random"))
+    with pytest.raises(ValueError, match="pass --expert FILE --supplementary FILE"):
+        resolve(Config(setting="own"))
+    with pytest.raises(ValueError, match="--corrupted-mask flags transitions of your --supplementary file"):
+        resolve(Config(corrupted_mask=m))
+    assert (resolve(Config()).setting, resolve(Config()).subsample) == ("noisy_expert", 20)
+    own = resolve(Config(expert=e, supplementary=s))
+    assert (own.setting, own.subsample) == ("own", 1)
+    with pytest.raises(ValueError, match=r"states \(11,\).*but Walker2d-v5 has \(17,\).*is --env the task"):
+        load_data(Config(env="Walker2d-v5", expert=e, supplementary=s))
+    np.save(tmp_path / "short.npy", np.zeros(119, bool))
+    with pytest.raises(ValueError, match="has 119 entries but .*my_mixed.hdf5 holds 120 transitions"):
+        load_data(Config(expert=e, supplementary=s, corrupted_mask=str(tmp_path / "short.npy")))
+    (tmp_path / "bad.txt").write_text("0\n2\n" * 60)
+    with pytest.raises(ValueError, match=r"0/1 or true/false.*\['2'\]"):
+        load_data(Config(expert=e, supplementary=s, corrupted_mask=str(tmp_path / "bad.txt")))
+    with pytest.raises(FileNotFoundError, match="no HDF5 file at"):
+        load_data(Config(expert=str(tmp_path / "nope.hdf5"), supplementary=s))
+    _own_files(tmp_path / "wide", high=1.5)
+    with pytest.raises(ValueError, match=r"actions lie outside Hopper-v5's action box \[-1, 1\]"):
+        load_data(Config(expert=str(tmp_path / "wide" / "my_expert.hdf5"), supplementary=s))
+
+
+def test_own_mask_follows_the_rows_an_old_layout_file_keeps(tmp_path):
+    from recipes.mujoco.train import Config, load_data
+
+    _own_files(tmp_path, old_layout=True)  # no next_observations: unfinished episodes lose their last row
+    (tmp_path / "mask.txt").write_text("\n".join("1" if i % 2 else "0" for i in range(120)))
+    d = load_data(Config(expert=str(tmp_path / "my_expert.hdf5"), supplementary=str(tmp_path / "my_mixed.hdf5"),
+                         corrupted_mask=str(tmp_path / "mask.txt")))  # fmt: skip
+    kept = [r for start, n, ends in ((0, 30, True), (30, 30, False), (60, 30, True), (90, 30, False))
+            for r in range(start, start + n - (0 if ends else 1))]  # fmt: skip
+    assert len(d.supplementary["obs"]) == 118
+    assert d.is_corrupted.tolist() == [r % 2 == 1 for r in kept]
+
+
+def test_own_data_on_a_task_whose_actions_are_not_unit_box(tmp_path):
+    """Pendulum-v1 (actions in [-2, 2]): the data are rescaled to the tanh policy's [-1, 1], the
+    policy plays in [-2, 2], and the anchors are the expert file's return and a measured random one."""
+    from recipes.mujoco.train import Config, anchors, build, load_data
+
+    _own_files(tmp_path, obs_dim=3, act_dim=1, high=2.0)
+    cfg = Config(env="Pendulum-v1", method="bc", expert=str(tmp_path / "my_expert.hdf5"),
+                 supplementary=str(tmp_path / "my_mixed.hdf5"))  # fmt: skip
+    d = load_data(cfg)
+    raw = load_hdf5(tmp_path / "my_expert.hdf5")
+    np.testing.assert_allclose(d.expert["action"].numpy(), np.concatenate([t["action"] for t in raw]) / 2, atol=1e-6)
+    assert d.action_low.tolist() == [-2.0] and d.action_high.tolist() == [2.0]
+    module, _, _ = build(cfg, d)
+    with torch.no_grad():
+        module.policy.mean.bias.fill_(50.0)  # tanh saturates: the largest action the policy can play
+    assert module.act(np.zeros((2, 3), np.float32)) == pytest.approx(np.full((2, 1), 2.0), abs=1e-4)
+    expert_return, random_return = anchors(cfg)
+    assert expert_return == pytest.approx(np.mean([t["reward"].sum() for t in raw]))
+    assert np.isfinite(random_return) and random_return < 0  # Pendulum's rewards are costs
+
+
+def test_recipes_run_from_any_folder(tmp_path):
+    """``import recipes`` works outside the clone (installed beside the package)."""
+    env = {"PATH": "", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-m", "recipes.mujoco.train", "--help"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120, env=env)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "--supplementary" in res.stdout and "--corrupted-mask" in res.stdout
