@@ -30,7 +30,7 @@ from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, pending, run_grid
 from recipes.common.loggers import describe
 from recipes.common.progress import quiet_lightning
-from recipes.common.results import Stat, count, paper_column, summary, write_csv, write_markdown
+from recipes.common.results import Stat, count, mean_std, paper_column, summary, write_csv, write_markdown
 from recipes.mujoco.data import SETTINGS
 from recipes.mujoco.experts import ensure_minari
 from recipes.mujoco.train import METHODS, OWN, Config, anchors, load_own, resolve, run, run_name
@@ -127,9 +127,8 @@ def paper_layout(results: list[dict[str, Any]]) -> str:
         for e in envs:
             rs = cells.get((setting, steps, method, e), [])
             if rs:
-                ns = 100 * np.array([r["normalized_score"] for r in rs])
                 ret = np.mean([r["return"] for r in rs])
-                out.append(f"{ns.mean():.0f} ± {ns.std():.0f}% ({ret:.0f}, n={len(rs)})")
+                out.append(f"{mean_std([r['normalized_score'] for r in rs], digits=0, scale=100)}% ({ret:.0f}, n={len(rs)})")
             else:
                 out.append("–")
             paper = paper_score(e, setting, method)
