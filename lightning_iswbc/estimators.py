@@ -55,6 +55,7 @@ __all__ = [
     "FactorisedClassifierRatio",
     "FitContext",
     "FoldSplit",
+    "MixtureActionRatio",
     "RatioEstimator",
     "fit_label_channel",
     "make_estimator",
@@ -801,6 +802,188 @@ class FactorisedClassifierRatio(RatioEstimator):
             self.channel_matrix = torch.tensor(state["channel_matrix"])
 
 
+class MixtureActionRatio(RatioEstimator):
+    """``log w = log P(clean | x, a) − log(1 − ε̄)`` under a mixture model of the union's actions: the
+    continuous-action analogue of the label-noise channel, for corruption that replaces actions by
+    ones that do not depend on the state.
+
+    The union's action at ``x`` is modelled as the trusted policy's, ``π_E(a|x)``, with probability
+    ``1 − ε(x)`` and as noise ``q(a)`` with probability ``ε(x)``: ``q`` uniform on the box the union's
+    actions span (random actions, a random policy's trajectories, "some actions replaced by uniform
+    ones"), so ``p_U(a|x) = (1 − ε(x)) π_E(a|x) + ε(x) q(a)`` and
+    ``P(clean | x, a) = (1 − ε(x)) π_E(a|x) / p_U(a|x)``. ``π_E`` is a Gaussian MLP (mean and log-std
+    per action dimension) with, in the same network, the noise gate ``ε(x)`` (``gate=True``; a
+    constant ``ε`` otherwise), cross-fitted over ``folds``. Round 0 fits ``π_E`` on the trusted
+    samples outside each fold, with one ``ε`` fitted by EM; each further round is an EM step:
+    ``π_E`` refitted on the union outside each fold drawn ∝ every sample's ``P(clean)``, and the gate
+    on the union's ``P(noise)``. The std temperature and the round kept are chosen by the
+    out-of-fold log-likelihood of **all the union's actions** under the mixture: no corruption
+    flag, no reward. Since ``P(clean) ≤ 1``, no sample can weigh more than ``1 / (1 − ε̄)``
+    (``ε̄``: the estimated noise share of the supplementary data), so no trusted sample takes the
+    union's mass.
+
+    Unlike :class:`ConditionalRatio` it needs no ratio of state densities: a random policy's
+    transitions at states the trusted trajectory never visits are found by their actions (no
+    Gaussian fits uniform actions as well as ``q`` does, and the gate learns that those states
+    hold noise). It is wrong for corruption whose actions depend on the state (a worse but
+    deterministic policy): use ``"conditional"`` there.
+
+    Args:
+        folds: number of folds ``K``.
+        steps: Adam steps of round 0 (on the trusted samples).
+        refine_steps: Adam steps of each EM round.
+        rounds: EM rounds after round 0.
+        batch_size: samples per member per step.
+        hidden_sizes, lr, weight_decay: the heads' MLP and Adam.
+        min_log_std: floor of the heads' log-std.
+        gate: a state-dependent noise share ``ε(x)`` (else one ``ε`` for all states).
+
+    Example:
+        >>> MixtureActionRatio(folds=3, steps=10).name
+        'mixture'
+    """
+
+    name = "mixture"
+
+    def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 256,
+                 hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
+                 min_log_std: float = -5.0, gate: bool = True) -> None:  # fmt: skip
+        super().__init__()
+        _check_common(folds, steps, batch_size)
+        if rounds < 0 or refine_steps < 1:
+            raise ValueError(f"`rounds` should be >= 0 and `refine_steps` >= 1, got {rounds} and {refine_steps}")
+        self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
+        self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
+        self.min_log_std, self.gate = min_log_std, gate
+        self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+        self.noise_fraction = float("nan")
+        self.round_loglik: list[float] = []
+
+    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0) -> Tensor:
+        """``log N(a; μ, (τσ)²)`` summed over action dimensions, ``out = [μ, log σ, ...]``."""
+        d = a.shape[-1]
+        mean, log_std = out[..., :d], out[..., d : 2 * d].clamp(self.min_log_std, 2.0) + math.log(temperature)
+        return (-0.5 * ((a - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, clean: Tensor, steps: int, noisy: Tensor | None) -> None:
+        """``steps`` of the Gaussian NLL on draws ∝ ``clean`` and, given ``noisy`` (a ``P(noise)`` per
+        union sample), the gate's cross-entropy against it on uniform draws."""
+        bce = nn.functional.binary_cross_entropy_with_logits
+        ones = torch.ones(len(clean))
+        for _ in range(steps):
+            g = ens.generator(ens.steps_done)
+            x, a = _batch(ctx, ens.draw([clean], self.batch_size, g))
+            loss = -self._gaussian(ens.net(x), a.float()).mean()
+            if noisy is not None:
+                idx = ens.draw([ones], self.batch_size, g)
+                xu, _ = _batch(ctx, idx)
+                loss = loss + bce(ens.net(xu)[..., -1], noisy[idx].to(xu.device))
+            ens.step(loss)
+
+    def _pass(self, ctx: FitContext, ens: _FoldEnsemble, width: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Out-of-fold and in-fold network outputs ``[n, width]`` and the actions ``[n, d]`` of every union sample."""
+        fold, k = ens.split.fold.to(ctx.device), ens.folds
+        x0, a0 = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
+        d = a0.reshape(1, -1).shape[-1]
+
+        def chunk(b: dict[str, Any]) -> Tensor:
+            x, a = _xy(ctx, b)
+            out = ens.net(x.unsqueeze(0).expand(k, *x.shape))  # [K, B, width]
+            f, ar = fold[b["index"].to(ctx.device)], torch.arange(len(x), device=ctx.device)
+            return torch.cat([out[f, ar], out[(f + 1) % k, ar], a.reshape(len(x), -1).float()], -1)
+
+        flat = ctx.over_union(chunk, ctx.inference_batch_size, 2 * width + d)
+        return flat[:, :width], flat[:, width : 2 * width], flat[:, 2 * width :]
+
+    def _log_clean(self, out: Tensor, a: Tensor, log_q: Tensor, t: float, eps: float | None) -> tuple[Tensor, Tensor]:
+        """``log P(clean | x, a)`` and ``log p_U(a|x)`` from the network's outputs, with the gate's
+        ``ε(x)`` (``eps=None``) or one ``ε``."""
+        log_pe = self._gaussian(out, a, t)
+        if eps is None:
+            logit = out[:, -1].clamp(-9.0, 9.0)
+            lc, ln = nn.functional.logsigmoid(-logit) + log_pe, nn.functional.logsigmoid(logit) + log_q
+        else:
+            lc, ln = math.log1p(-eps) + log_pe, math.log(eps) + log_q
+        log_pu = torch.logaddexp(lc, ln)
+        return lc - log_pu, log_pu
+
+    @staticmethod
+    def _em_noise(log_pe: Tensor, log_q: Tensor, supp: Tensor, iters: int = 100) -> float:
+        """One ``ε`` maximising the supplementary samples' ``Σ log[(1 − ε) π_E + ε q]`` (EM; concave in ε)."""
+        eps = 0.5
+        for _ in range(iters):
+            lc, ln = math.log1p(-eps) + log_pe[supp], math.log(eps) + log_q[supp]
+            new = float(torch.sigmoid(ln - lc).mean().clamp(1e-4, 1 - 1e-4))  # mean P(noise | x, a)
+            done, eps = abs(new - eps) < 1e-6, new
+            if done:
+                break
+        return eps
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        if ctx.num_classes is not None:
+            raise ValueError("estimator='mixture' models continuous actions; for discrete targets use 'factorised'")
+        folds = _trusted_count(ctx, self.folds)
+        is_e = ctx.union.is_expert
+        x0, a0 = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
+        d = a0.reshape(1, -1).shape[-1]
+        width = 2 * d + (1 if self.gate else 0)
+        base = self._fits * 16
+        ens = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
+                            tag=base + 9)  # fmt: skip
+        self._fit_heads(ctx, ens, is_e.float(), self.steps, None)
+        best: tuple[float, Tensor, Tensor, float, float, int] | None = None
+        self.round_loglik = []
+        for r in range(self.rounds + 1):
+            oof, inf, a = self._pass(ctx, ens, width)
+            is_e_d = is_e.to(a.device)
+            lo, hi = a.min(0).values, a.max(0).values
+            log_q = -(hi - lo).clamp_min(1e-3).log().sum().expand(len(a))  # uniform on the union's action box
+            round_best: tuple[float, Tensor, Tensor, float, float] | None = None
+            for t in self.temperatures:
+                # The gate is trained from round 1 on; before, one ε fitted by EM.
+                eps = None if self.gate and r > 0 else self._em_noise(self._gaussian(oof, a, t), log_q, ~is_e_d)
+                lclean, log_pu = self._log_clean(oof, a, log_q, t, eps)
+                ll = float(log_pu[~is_e_d].mean())
+                if round_best is None or ll > round_best[0]:
+                    eps_bar = float(1 - lclean[~is_e_d].exp().mean())
+                    round_best = (ll, lclean, self._log_clean(inf, a, log_q, t, eps)[0], eps_bar, t)
+            assert round_best is not None
+            self.round_loglik.append(round_best[0])
+            if best is None or round_best[0] > best[0]:
+                best = (*round_best, r)
+            if r == self.rounds:
+                break
+            # EM: π_E refitted on the union drawn ∝ P(clean) (trusted samples: 1), the gate on P(noise).
+            clean = torch.where(is_e_d, torch.zeros_like(round_best[1]), round_best[1]).exp().clamp(0, 1).cpu()
+            refit = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
+                                  tag=base + 10 + r)  # fmt: skip
+            refit.split = ens.split  # same folds: no sample's π_E ever saw it
+            self._fit_heads(ctx, refit, clean, self.refine_steps, 1 - clean if self.gate else None)
+            ens = refit
+        assert best is not None
+        ll, lclean, in_lclean, eps_bar, t, kept = best
+        self.noise_fraction = eps_bar
+        is_e_d = is_e.to(lclean.device)
+        shift = -math.log(max(1 - eps_bar, 1e-6))  # P(clean) / (1 − ε̄): clean supplementary samples weigh ~1
+        self.diagnostics = {
+            "disc/mixture_noise_fraction": eps_bar,
+            "disc/heldout_union_logloss": -ll,
+            "disc/rounds_kept": float(kept),
+            "disc/std_temperature": t,
+            "disc/memorisation": _gauge(in_lclean, lclean, is_e_d),
+        }
+        self._fits += 1
+        return (lclean + shift).clamp(min=-30.0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "noise_fraction": self.noise_fraction, "round_loglik": list(self.round_loglik)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.noise_fraction = float(state.get("noise_fraction", float("nan")))
+        self.round_loglik = list(state.get("round_loglik", []))
+
+
 def fit_label_channel(log_p: Tensor, y: Tensor, iters: int = 100, tol: float = 1e-6, prior: float = 1e-3) -> Tensor:
     """The label-noise channel ``T[y, ỹ] = P(observed ỹ | clean y)`` that maximises
     ``Σ_i log Σ_y p(y|x_i) T[y, ỹ_i]`` given clean-label log-probabilities ``log_p`` ``[n, C]`` and the
@@ -857,7 +1040,7 @@ def _check_common(folds: int, steps: int, batch_size: int) -> None:
         raise ValueError(f"`batch_size` should be >= 1, got {batch_size}")
 
 
-ESTIMATORS = ("paper", "crossfit", "conditional", "factorised")
+ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 
 
 def _option(text: str) -> int | float | bool | tuple[int, ...]:
@@ -898,4 +1081,6 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
         return ConditionalRatio(**kwargs)
     if name == "factorised":
         return FactorisedClassifierRatio(**kwargs)
+    if name == "mixture":
+        return MixtureActionRatio(**kwargs)
     raise ValueError(f"`estimator` should be one of {ESTIMATORS} or a RatioEstimator, got {name!r}")

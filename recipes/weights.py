@@ -34,9 +34,8 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import DiscriminatorCallback, batch_collate, make_union, weighted_mean
-from lightning_iswbc.estimators import make_estimator
+from lightning_iswbc.estimators import ESTIMATORS, make_estimator
 
-ESTIMATORS = ("paper", "crossfit", "conditional", "factorised")
 COLUMNS = ("ess", "mean_w_trusted", "mean_w_clean", "mean_w_corrupted", "auc_clean_vs_corrupted", "memorisation",
            "heldout_loss", "seconds")  # fmt: skip
 

@@ -1,8 +1,9 @@
 """Worker for the 2-process DDP test (run as a script; Lightning re-launches it per rank).
 
 Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
-With ISWBC_ESTIMATOR=factorised (or conditional) the callback uses that cross-fitted estimator,
-refitted every epoch, instead of the paper's joint discriminator.
+With ISWBC_ESTIMATOR=factorised (or conditional, or mixture: continuous actions and a linear
+policy) the callback uses that cross-fitted estimator, refitted every epoch, instead of the
+paper's joint discriminator.
 Each rank writes OUT_DIR/rank{r}.pt with the union weights, the indices it trained on per
 epoch, the sampler's global draw per epoch, and the final parameters.
 """
@@ -19,13 +20,23 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).parent))
-from helpers import TinyClassifier, label_noise_problem  # noqa: E402
+from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_noise_problem  # noqa: E402
 
 from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union  # noqa: E402
-from lightning_iswbc.estimators import ConditionalRatio, FactorisedClassifierRatio  # noqa: E402
+from lightning_iswbc.estimators import ConditionalRatio, FactorisedClassifierRatio, MixtureActionRatio  # noqa: E402
 
 
 class Recorder(TinyClassifier):
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: dict[int, list[int]] = {}
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        self.seen.setdefault(self.current_epoch, []).extend(batch["index"].tolist())
+        return super().training_step(batch, batch_idx)
+
+
+class RegressionRecorder(TinyRegressor):
     def __init__(self) -> None:
         super().__init__()
         self.seen: dict[int, list[int]] = {}
@@ -45,10 +56,15 @@ class DrawRecorder(L.Callback):
 
 def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     torch.set_num_threads(1)
-    expert, supp, bad = label_noise_problem()
+    mixture = os.environ.get("ISWBC_ESTIMATOR") == "mixture"  # continuous actions
+    expert, supp, bad = action_noise_problem() if mixture else label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
-    if os.environ.get("ISWBC_ESTIMATOR") in ("factorised", "conditional"):
+    if mixture:
+        est_m = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+        cb = DiscriminatorCallback(expert, union, target_embedding="identity", estimator=est_m, schedule="refresh",
+                                   refresh_every_n_epochs=1, sampler=sampler)
+    elif os.environ.get("ISWBC_ESTIMATOR") in ("factorised", "conditional"):
         est = (FactorisedClassifierRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
                if os.environ["ISWBC_ESTIMATOR"] == "factorised"
                else ConditionalRatio(folds=3, steps=20, batch_size=16, hidden_sizes=(8,)))
@@ -58,7 +74,7 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(16,),
                                    batch_size=32, gradient_penalty="interpolates", sampler=sampler)
     draws = DrawRecorder(sampler)
-    model = Recorder()
+    model = RegressionRecorder() if mixture else Recorder()
     trainer = L.Trainer(
         accelerator="cpu", devices=2, strategy="ddp", max_epochs=max_epochs, logger=False,
         enable_progress_bar=False, enable_model_summary=False,

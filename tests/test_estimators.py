@@ -8,7 +8,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from helpers import TinyClassifier, label_noise_problem, quiet_trainer
+from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_noise_problem, quiet_trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
@@ -19,6 +19,7 @@ from lightning_iswbc.estimators import (
     EnsembleMLP,
     FactorisedClassifierRatio,
     FoldSplit,
+    MixtureActionRatio,
     fit_label_channel,
     make_estimator,
 )
@@ -217,14 +218,17 @@ def test_residual_conditional_ratio_finds_wrong_actions_away_from_the_trusted_st
 
 def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None,  # type: ignore[no-untyped-def]
                   name: str = "factorised"):  # fmt: skip
-    expert, supp, bad = label_noise_problem()
+    expert, supp, bad = action_noise_problem() if name == "mixture" else label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     est = (FactorisedClassifierRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
            if name == "factorised" else
+           MixtureActionRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
+           if name == "mixture" else
            ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,), residual=name == "residual"))  # fmt: skip
-    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator=est, schedule=schedule,
+    emb = "identity" if name == "mixture" else "onehot"
+    cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=est, schedule=schedule,
                                refresh_every_n_epochs=2)  # fmt: skip
-    model = TinyClassifier()
+    model = TinyRegressor() if name == "mixture" else TinyClassifier()
     loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, shuffle=False)
     trainer = quiet_trainer(max_epochs=epochs, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
                             enable_checkpointing=True)  # fmt: skip
@@ -233,7 +237,7 @@ def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = Non
 
 
 @pytest.mark.parametrize(("schedule", "name"), [("pretrain", "factorised"), ("refresh", "factorised"),
-                                                 ("refresh", "conditional"), ("refresh", "residual")])
+                                                 ("refresh", "conditional"), ("refresh", "residual"), ("refresh", "mixture")])
 def test_estimator_resume_is_exact(tmp_path: Path, schedule: str, name: str) -> None:
     cb_full, model_full = run_resumable(tmp_path / "full", 4, schedule, name=name)
     run_resumable(tmp_path / "part", 3, schedule, name=name)
@@ -296,3 +300,29 @@ def test_early_stopping_keeps_the_step_with_the_best_heldout_auc() -> None:
     assert set(stopped.diagnostics) >= {"disc/joint_steps_kept", "disc/joint_heldout_auc"}
     assert stopped.diagnostics["disc/joint_steps_kept"] < 400
     assert float(w_stop.log().std()) < float(w_full.log().std())  # closer to the true, flat ratio
+
+
+@pytest.mark.parametrize("shift", [0.0, 3.0])
+def test_mixture_finds_random_actions_with_honest_trusted_weights(shift: float) -> None:
+    # A third of the union's actions are uniform; with shift > 0 they also sit at states the
+    # trusted set never visits (expert & random), where a state ratio is all a discriminator has.
+    expert, supp, bad = action_noise_problem(n_e=40, n_s=1200, seed=1, shift=shift)
+    est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32))
+    cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
+    m = cb.weight_metrics()
+    assert m["weights/auc_clean_vs_corrupted"] > 0.95
+    # The noise share is rougher where the noise sits at states of its own (0.40 for 0.32 here).
+    assert abs(est.noise_fraction - float(bad.float().mean())) < (0.06 if shift == 0 else 0.12)
+    # No memorisation: the trusted points weigh what clean supplementary points weigh.
+    assert m["weights/mean_expert"] == pytest.approx(m["weights/mean_clean"], rel=0.25)
+    assert est.diagnostics["disc/memorisation"] == pytest.approx(1.0, abs=0.5)
+    state = est.state_dict()
+    again = MixtureActionRatio()
+    again.load_state_dict(state)
+    assert again.noise_fraction == est.noise_fraction and again.round_loglik == est.round_loglik
+
+
+def test_mixture_on_discrete_targets_says_what_to_use() -> None:
+    expert, supp, _ = label_noise_problem()
+    with pytest.raises(ValueError, match="continuous actions; for discrete targets use 'factorised'"):
+        fit_weights(expert, supp, MixtureActionRatio(folds=3, steps=5, batch_size=8), target_embedding="onehot")
