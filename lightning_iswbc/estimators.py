@@ -837,6 +837,8 @@ class MixtureActionRatio(RatioEstimator):
         hidden_sizes, lr, weight_decay: the heads' MLP and Adam.
         min_log_std: floor of the heads' log-std.
         gate: a state-dependent noise share ``ε(x)`` (else one ``ε`` for all states).
+        dof: 0 for Gaussian heads; > 0 for Student-t heads with these degrees of freedom, whose
+            heavier tails keep a clean action the heads predict a few scales off on the clean side.
 
     Example:
         >>> MixtureActionRatio(folds=3, steps=10).name
@@ -847,23 +849,31 @@ class MixtureActionRatio(RatioEstimator):
 
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 256,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
-                 min_log_std: float = -5.0, gate: bool = True) -> None:  # fmt: skip
+                 min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
             raise ValueError(f"`rounds` should be >= 0 and `refine_steps` >= 1, got {rounds} and {refine_steps}")
         self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
-        self.min_log_std, self.gate = min_log_std, gate
+        if dof < 0:
+            raise ValueError(f"`dof` should be >= 0 (0: Gaussian), got {dof}")
+        self.min_log_std, self.gate, self.dof = min_log_std, gate, dof
         self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.noise_fraction = float("nan")
         self.round_loglik: list[float] = []
 
     def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0) -> Tensor:
-        """``log N(a; μ, (τσ)²)`` summed over action dimensions, ``out = [μ, log σ, ...]``."""
+        """``log π_E(a|x)`` summed over action dimensions, ``out = [μ, log σ, ...]``: a Gaussian of std
+        ``τσ`` or, with ``dof`` > 0, a Student-t of that scale and ``dof`` degrees of freedom."""
         d = a.shape[-1]
         mean, log_std = out[..., :d], out[..., d : 2 * d].clamp(self.min_log_std, 2.0) + math.log(temperature)
-        return (-0.5 * ((a - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        z2 = ((a - mean) / log_std.exp()) ** 2
+        if self.dof > 0:
+            nu = self.dof
+            const = math.lgamma((nu + 1) / 2) - math.lgamma(nu / 2) - 0.5 * math.log(nu * math.pi)
+            return (const - log_std - 0.5 * (nu + 1) * torch.log1p(z2 / nu)).sum(-1)
+        return (-0.5 * z2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
     def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, clean: Tensor, steps: int, noisy: Tensor | None) -> None:
         """``steps`` of the Gaussian NLL on draws ∝ ``clean`` and, given ``noisy`` (a ``P(noise)`` per

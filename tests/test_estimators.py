@@ -263,7 +263,7 @@ def test_estimator_options_are_checked() -> None:
     assert cb.estimator == "paper"
     assert DiscriminatorCallback(expert, union, schedule="joint").estimator == "paper"
     assert DiscriminatorCallback(expert, union, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
-    assert DiscriminatorCallback(expert, union).estimator.name == "conditional"  # type: ignore[union-attr]
+    assert DiscriminatorCallback(expert, union).estimator.name == "mixture"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
     # A name with options, as a command line writes it.
@@ -302,12 +302,12 @@ def test_early_stopping_keeps_the_step_with_the_best_heldout_auc() -> None:
     assert float(w_stop.log().std()) < float(w_full.log().std())  # closer to the true, flat ratio
 
 
-@pytest.mark.parametrize("shift", [0.0, 3.0])
-def test_mixture_finds_random_actions_with_honest_trusted_weights(shift: float) -> None:
+@pytest.mark.parametrize(("shift", "dof"), [(0.0, 0.0), (3.0, 0.0), (0.0, 3.0)])
+def test_mixture_finds_random_actions_with_honest_trusted_weights(shift: float, dof: float) -> None:
     # A third of the union's actions are uniform; with shift > 0 they also sit at states the
     # trusted set never visits (expert & random), where a state ratio is all a discriminator has.
     expert, supp, bad = action_noise_problem(n_e=40, n_s=1200, seed=1, shift=shift)
-    est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32))
+    est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32), dof=dof)
     cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
     m = cb.weight_metrics()
     assert m["weights/auc_clean_vs_corrupted"] > 0.95
@@ -320,6 +320,16 @@ def test_mixture_finds_random_actions_with_honest_trusted_weights(shift: float) 
     again = MixtureActionRatio()
     again.load_state_dict(state)
     assert again.noise_fraction == est.noise_fraction and again.round_loglik == est.round_loglik
+
+
+def test_mixture_student_heads_have_heavier_tails_and_options_are_checked() -> None:
+    est = MixtureActionRatio(dof=3.0)
+    out, a = torch.zeros(1, 2), torch.tensor([[0.0], [6.0]])
+    gauss, student = MixtureActionRatio()._gaussian(out.expand(2, 2), a), est._gaussian(out.expand(2, 2), a)
+    # Same scale: the Student-t's density falls far less at 6 scales off than the Gaussian's.
+    assert float(student[0] - student[1]) < 8 < float(gauss[0] - gauss[1])
+    with pytest.raises(ValueError, match="`dof` should be >= 0"):
+        MixtureActionRatio(dof=-1)
 
 
 def test_mixture_on_discrete_targets_says_what_to_use() -> None:

@@ -40,11 +40,11 @@ class DiscriminatorCallback(WeightingCallback):
 
     Estimators (``estimator=``):
         - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
-          ``"onehot"``/``"random_projection"``), ``"conditional"`` for continuous ones, and
+          ``"onehot"``/``"random_projection"``), ``"mixture"`` for continuous ones, and
           ``"paper"`` when ``schedule="joint"`` is asked for.
         - ``"paper"``: the published in-sample discriminator, with every schedule and penalty
           below. It memorises a small trusted set (``disc/...`` diagnostics show it).
-        - ``"crossfit"``, ``"conditional"``, ``"factorised"``, or any
+        - ``"crossfit"``, ``"conditional"``, ``"factorised"``, ``"mixture"``, or any
           :class:`~lightning_iswbc.estimators.RatioEstimator`: fitted on the whole union
           before training (``pretrain``) or again every ``refresh_every_n_epochs``
           (``refresh``). Their trusted samples are the union's expert part.
@@ -408,7 +408,7 @@ class DiscriminatorCallback(WeightingCallback):
         else:
             if estimator == "auto":
                 discrete = num_classes is not None or not isinstance(target_embedding, str) or target_embedding != "identity"
-                estimator = "factorised" if discrete else "conditional"
+                estimator = "factorised" if discrete else "mixture"
             kwargs: dict[str, Any] = {}
             if tuple(hidden_sizes) != (256, 256):
                 kwargs["hidden_sizes"] = tuple(hidden_sizes)

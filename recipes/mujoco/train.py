@@ -7,7 +7,7 @@ Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
 - ``iswbc``: the union with :class:`~lightning_iswbc.DiscriminatorCallback`, joint schedule,
   interpolate gradient penalty (the published MuJoCo protocol, ``estimator="paper"``);
 - ``iswbc_xfit``: the union with the callback's default estimator (for continuous actions the
-  cross-fitted conditional ratio π_E(a|s)/π_U(a|s), fitted before training);
+  cross-fitted action-noise mixture, ``estimator="mixture"``, fitted before training);
 - ``oracle``: BC on the expert data plus the clean part of the supplementary data;
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
   ``DWBCCallback``.
@@ -36,6 +36,7 @@ from lightning_iswbc import (
     DemoDICECallback,
     DiscriminatorCallback,
     DWBCCallback,
+    ImportanceWeightedSampler,
     TensorDictDataset,
     batch_collate,
     make_union,
@@ -104,6 +105,8 @@ class Config:
             measured return, or with your own files the mean return of the ``expert`` file's episodes.
         random_return: the return that scores 0%. Default: our measured random return, or with your
             own files the uniform-random policy's, measured over 10 episodes before training.
+        resample: ``iswbc``/``iswbc_xfit``: apply the weights by drawing each batch ∝ weight
+            (``ImportanceWeightedSampler``) instead of weighting each sample's loss.
         estimator: ``iswbc_xfit`` only: the ratio estimator with its options, as
             ``make_estimator`` reads them (``conditional@marginal_power=0.5``); empty for the
             callback's default.
@@ -134,6 +137,7 @@ class Config:
     corrupted_mask: str = ""
     expert_return: float | None = None
     random_return: float | None = None
+    resample: bool = False
     estimator: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -267,6 +271,9 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
     module = PolicyModule(obs_dim, act_dim, data.obs_mean, data.obs_std, lr=cfg.lr, action_low=data.action_low,
                           action_high=data.action_high)  # fmt: skip
     callbacks: list[L.Callback] = []
+    weighted: ImportanceWeightedSampler | None = None
+    if cfg.resample and cfg.method not in ("iswbc", "iswbc_xfit"):
+        raise ValueError(f"`resample` applies ISW-BC's weights by resampling; method {cfg.method!r} has none to apply")
     if cfg.method == "bc":
         train_set = TensorDictDataset(data.expert)
     elif cfg.method == "oracle":
@@ -276,6 +283,9 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
         train_set = TensorDictDataset(data.oracle_expert())
     else:
         train_set = make_union(data.expert, data.supplementary, is_corrupted=data.is_corrupted)
+        if cfg.resample and cfg.method in ("iswbc", "iswbc_xfit"):
+            weighted = ImportanceWeightedSampler(torch.ones(len(train_set)), num_samples=cfg.eval_every * cfg.batch_size,
+                                                 seed=cfg.seed)  # fmt: skip
         if cfg.method == "iswbc":
             callbacks.append(
                 DiscriminatorCallback(
@@ -287,12 +297,13 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
                     gp_coef=cfg.gp_coef,
                     batch_size=cfg.batch_size,
                     seed=cfg.seed,
+                    sampler=weighted,
                     **cfg.extra,
                 )
             )
         elif cfg.method == "iswbc_xfit":
             callbacks.append(DiscriminatorCallback(data.expert, train_set, estimator=cfg.estimator or "auto", seed=cfg.seed,
-                                                   **cfg.extra))  # fmt: skip
+                                                   sampler=weighted, **cfg.extra))  # fmt: skip
         elif cfg.method == "demodice":
             # Cost network BCE + interpolate GP 0.1, ν with γ = 0.99 and α = 0 (published).
             callbacks.append(DemoDICECallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
@@ -301,7 +312,7 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
     # One "epoch" = one evaluation interval: epoch-end work (full-union weight refresh,
     # metrics) then runs once per evaluation instead of every len(union)/batch steps.
     g = torch.Generator().manual_seed(cfg.seed)
-    sampler = RandomSampler(train_set, replacement=True, num_samples=cfg.eval_every * cfg.batch_size, generator=g)
+    sampler = weighted or RandomSampler(train_set, replacement=True, num_samples=cfg.eval_every * cfg.batch_size, generator=g)
     loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, collate_fn=batch_collate)
     return module, loader, callbacks
 

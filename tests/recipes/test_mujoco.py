@@ -292,7 +292,17 @@ def test_default_estimator_takes_options_from_the_config(trajs):
     est = callbacks[0].estimator
     assert est.marginal_power == 0.5 and est.joint.steps == 3 and est.joint.hidden_sizes == (8,)
     _, _, (default,) = build(Config(method="iswbc_xfit"), d)
-    assert default.estimator.marginal_power == 0.0
+    assert default.estimator.name == "mixture"
+
+
+def test_resample_draws_batches_by_weight_and_only_for_iswbc(trajs):
+    from lightning_iswbc import ImportanceWeightedSampler
+
+    d = make_setting("noisy_expert", *trajs, subsample=2)
+    _, loader, (cb,) = build(Config(method="iswbc_xfit", resample=True, steps=4, batch_size=32, eval_every=4), d)
+    assert isinstance(loader.sampler, ImportanceWeightedSampler) and cb.sampler is loader.sampler
+    with pytest.raises(ValueError, match="method 'nbcu' has none to apply"):
+        build(Config(method="nbcu", resample=True), d)
 
 
 def test_benchmark_command_tiny_and_resumable(tmp_path):
