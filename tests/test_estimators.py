@@ -263,7 +263,7 @@ def test_estimator_options_are_checked() -> None:
     assert cb.estimator == "paper"
     assert DiscriminatorCallback(expert, union, schedule="joint").estimator == "paper"
     assert DiscriminatorCallback(expert, union, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
-    assert DiscriminatorCallback(expert, union).estimator.name == "mixture"  # type: ignore[union-attr]
+    assert DiscriminatorCallback(expert, union).estimator.name == "conditional"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
     # A name with options, as a command line writes it.

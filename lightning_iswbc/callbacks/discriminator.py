@@ -40,7 +40,7 @@ class DiscriminatorCallback(WeightingCallback):
 
     Estimators (``estimator=``):
         - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
-          ``"onehot"``/``"random_projection"``), ``"mixture"`` for continuous ones, and
+          ``"onehot"``/``"random_projection"``), ``"conditional"`` for continuous ones, and
           ``"paper"`` when ``schedule="joint"`` is asked for.
         - ``"paper"``: the published in-sample discriminator, with every schedule and penalty
           below. It memorises a small trusted set (``disc/...`` diagnostics show it).
@@ -408,7 +408,7 @@ class DiscriminatorCallback(WeightingCallback):
         else:
             if estimator == "auto":
                 discrete = num_classes is not None or not isinstance(target_embedding, str) or target_embedding != "identity"
-                estimator = "factorised" if discrete else "mixture"
+                estimator = "factorised" if discrete else "conditional"
             kwargs: dict[str, Any] = {}
             if tuple(hidden_sizes) != (256, 256):
                 kwargs["hidden_sizes"] = tuple(hidden_sizes)

@@ -7,7 +7,8 @@ Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
 - ``iswbc``: the union with :class:`~lightning_iswbc.DiscriminatorCallback`, joint schedule,
   interpolate gradient penalty (the published MuJoCo protocol, ``estimator="paper"``);
 - ``iswbc_xfit``: the union with the callback's default estimator (for continuous actions the
-  cross-fitted action-noise mixture, ``estimator="mixture"``, fitted before training);
+  cross-fitted conditional ratio π_E(a|s)/π_U(a|s), fitted before training; ``--estimator``
+  picks another, e.g. ``mixture``);
 - ``oracle``: BC on the expert data plus the clean part of the supplementary data;
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
   ``DWBCCallback``.
