@@ -890,11 +890,9 @@ class MixtureActionRatio(RatioEstimator):
                 loss = loss + bce(ens.net(xu)[..., -1], noisy[idx].to(xu.device))
             ens.step(loss)
 
-    def _pass(self, ctx: FitContext, ens: _FoldEnsemble, width: int) -> tuple[Tensor, Tensor, Tensor]:
+    def _pass(self, ctx: FitContext, ens: _FoldEnsemble, width: int, d: int) -> tuple[Tensor, Tensor, Tensor]:
         """Out-of-fold and in-fold network outputs ``[n, width]`` and the actions ``[n, d]`` of every union sample."""
         fold, k = ens.split.fold.to(ctx.device), ens.folds
-        x0, a0 = _batch(ctx, torch.zeros(1, 1, dtype=torch.long))
-        d = a0.reshape(1, -1).shape[-1]
 
         def chunk(b: dict[str, Any]) -> Tensor:
             x, a = _xy(ctx, b)
@@ -905,10 +903,10 @@ class MixtureActionRatio(RatioEstimator):
         flat = ctx.over_union(chunk, ctx.inference_batch_size, 2 * width + d)
         return flat[:, :width], flat[:, width : 2 * width], flat[:, 2 * width :]
 
-    def _log_clean(self, out: Tensor, a: Tensor, log_q: Tensor, t: float, eps: float | None) -> tuple[Tensor, Tensor]:
-        """``log P(clean | x, a)`` and ``log p_U(a|x)`` from the network's outputs, with the gate's
-        ``ε(x)`` (``eps=None``) or one ``ε``."""
-        log_pe = self._gaussian(out, a, t)
+    @staticmethod
+    def _log_clean(out: Tensor, log_pe: Tensor, log_q: Tensor, eps: float | None) -> tuple[Tensor, Tensor]:
+        """``log P(clean | x, a)`` and ``log p_U(a|x)`` from ``log π_E(a|x)`` and, for the gate's
+        ``ε(x)`` (``eps=None``), the network's outputs; or with one ``ε``."""
         if eps is None:
             logit = out[:, -1].clamp(-9.0, 9.0)
             lc, ln = nn.functional.logsigmoid(-logit) + log_pe, nn.functional.logsigmoid(logit) + log_q
@@ -944,19 +942,21 @@ class MixtureActionRatio(RatioEstimator):
         best: tuple[float, Tensor, Tensor, float, float, int] | None = None
         self.round_loglik = []
         for r in range(self.rounds + 1):
-            oof, inf, a = self._pass(ctx, ens, width)
+            oof, inf, a = self._pass(ctx, ens, width, d)
             is_e_d = is_e.to(a.device)
             lo, hi = a.min(0).values, a.max(0).values
             log_q = -(hi - lo).clamp_min(1e-3).log().sum().expand(len(a))  # uniform on the union's action box
             round_best: tuple[float, Tensor, Tensor, float, float] | None = None
             for t in self.temperatures:
                 # The gate is trained from round 1 on; before, one ε fitted by EM.
-                eps = None if self.gate and r > 0 else self._em_noise(self._gaussian(oof, a, t), log_q, ~is_e_d)
-                lclean, log_pu = self._log_clean(oof, a, log_q, t, eps)
+                log_pe = self._gaussian(oof, a, t)
+                eps = None if self.gate and r > 0 else self._em_noise(log_pe, log_q, ~is_e_d)
+                lclean, log_pu = self._log_clean(oof, log_pe, log_q, eps)
                 ll = float(log_pu[~is_e_d].mean())
                 if round_best is None or ll > round_best[0]:
                     eps_bar = float(1 - lclean[~is_e_d].exp().mean())
-                    round_best = (ll, lclean, self._log_clean(inf, a, log_q, t, eps)[0], eps_bar, t)
+                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t), log_q, eps)[0]
+                    round_best = (ll, lclean, in_lclean, eps_bar, t)
             assert round_best is not None
             self.round_loglik.append(round_best[0])
             if best is None or round_best[0] > best[0]:

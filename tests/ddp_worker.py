@@ -26,24 +26,24 @@ from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, ba
 from lightning_iswbc.estimators import ConditionalRatio, FactorisedClassifierRatio, MixtureActionRatio  # noqa: E402
 
 
-class Recorder(TinyClassifier):
+class SeenRecorder:
+    """Mixin for a learner: records, per epoch, the union indices this rank trained on."""
+
     def __init__(self) -> None:
         super().__init__()
         self.seen: dict[int, list[int]] = {}
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        self.seen.setdefault(self.current_epoch, []).extend(batch["index"].tolist())
-        return super().training_step(batch, batch_idx)
+        self.seen.setdefault(self.current_epoch, []).extend(batch["index"].tolist())  # type: ignore[attr-defined]
+        return super().training_step(batch, batch_idx)  # type: ignore[misc]
 
 
-class RegressionRecorder(TinyRegressor):
-    def __init__(self) -> None:
-        super().__init__()
-        self.seen: dict[int, list[int]] = {}
+class Recorder(SeenRecorder, TinyClassifier):
+    pass
 
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        self.seen.setdefault(self.current_epoch, []).extend(batch["index"].tolist())
-        return super().training_step(batch, batch_idx)
+
+class RegressionRecorder(SeenRecorder, TinyRegressor):
+    pass
 
 
 class DrawRecorder(L.Callback):

@@ -227,8 +227,7 @@ def main(argv: list[str] | None = None) -> None:
             try:  # your own files: checked (and the random return measured) once, before any run
                 first = resolve(replace(base, env=env, setting=setting))
                 if first.setting == OWN:
-                    load_own(first)
-                    expert_return, random_return = anchors(first)
+                    expert_return, random_return = anchors(first, load_own(first))
                     first = replace(first, expert_return=expert_return, random_return=random_return)
             except (ValueError, FileNotFoundError, KeyError) as err:
                 cli.error(str(err))

@@ -239,6 +239,8 @@ class OfflineData:
         obs_std: supplementary state std + 1e-3.
         action_low / action_high: the environment's action box, where it is not [-1, 1]: the
             actions here are rescaled to [-1, 1] and the policy scales its own back.
+        expert_source_return: setting ``own``: the mean return of the expert source's episodes
+            (before subsampling), the default 100% of the normalised score.
     """
 
     expert: dict[str, Tensor]
@@ -248,6 +250,7 @@ class OfflineData:
     obs_std: np.ndarray
     action_low: np.ndarray | None = None
     action_high: np.ndarray | None = None
+    expert_source_return: float = float("nan")
 
     def oracle_expert(self) -> dict[str, Tensor]:
         """Expert data plus the clean part of the supplementary data (the oracle's set)."""
@@ -320,18 +323,21 @@ def make_setting(
 
 
 # ----------------------------------------------------------------------------- your own data
+def _is_file(src: str) -> bool:
+    """A source names a D4RL-style ``.hdf5``/``.h5`` file (or any existing file), else a Minari dataset ID."""
+    return src.endswith((".hdf5", ".h5")) or Path(src).is_file()
+
+
 def load_source(src: str) -> list[Trajectory]:
     """Trajectories of ``src``: a D4RL-style ``.hdf5``/``.h5`` file (or any existing file), else a
     Minari dataset ID. Each trajectory carries ``row``, its transitions' places in the source."""
-    if src.endswith((".hdf5", ".h5")) or Path(src).is_file():
-        return load_hdf5(src)
-    return load_minari(src)
+    return load_hdf5(src) if _is_file(src) else load_minari(src)
 
 
 def source_rows(src: str, trajs: list[Trajectory]) -> int:
     """How many transitions ``src`` holds: an HDF5 file's rows (some of which ``load_hdf5`` may
     drop), a Minari dataset's transitions."""
-    if src.endswith((".hdf5", ".h5")) or Path(src).is_file():
+    if _is_file(src):
         import h5py
 
         with h5py.File(src, "r") as f:
@@ -396,7 +402,8 @@ def make_own(
     mean, std = s_obs.mean(0), s_obs.std(0) + 1e-3
     rows = np.concatenate([t.get("row", np.zeros(len(t["reward"]), int)) for t in supp])
     flags = torch.as_tensor(corrupted[rows] if corrupted is not None else np.zeros(len(rows), bool))
-    return OfflineData(_tensors(expert, mean, std), _tensors(supp, mean, std), flags, mean, std)
+    return OfflineData(_tensors(expert, mean, std), _tensors(supp, mean, std), flags, mean, std,
+                       expert_source_return=float(returns(expert_trajs).mean()))  # fmt: skip
 
 
 def _with_flags(t: Trajectory) -> Trajectory:

@@ -53,7 +53,6 @@ from recipes.mujoco.data import (
     make_own,
     make_setting,
     random_policy,
-    returns,
     source_rows,
 )
 from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert, rollout_returns
@@ -210,14 +209,15 @@ def load_own(cfg: Config) -> OfflineData:
     return data
 
 
-def anchors(cfg: Config) -> tuple[float, float]:
+def anchors(cfg: Config, data: OfflineData) -> tuple[float, float]:
     """``(expert_return, random_return)`` of the normalised score (see :class:`Config`), found or
-    measured before training, so that a missing anchor stops the run at its start."""
+    measured before training, so that a missing anchor stops the run at its start; ``data`` is the
+    run's (with your own files it knows the expert file's mean return)."""
     cfg = resolve(cfg)
     expert, rand = cfg.expert_return, cfg.random_return
     if cfg.setting == OWN:
         if expert is None:
-            expert = float(returns(load_source(cfg.expert)).mean())
+            expert = data.expert_source_return
         if rand is None:
             rand = float(rollout_returns(cfg.env, random_policy(cfg.env, 1000), 10, 1000).mean())
     elif expert is None or rand is None:
@@ -252,16 +252,14 @@ def load_replay(cfg: Config) -> list:
     src = cfg.replay_source or (
         f"{cfg.data}_replay.hdf5" if cfg.data != "minari" else f"runs/mujoco_experts/{cfg.env}_replay.hdf5"
     )
-    if src.endswith((".hdf5", ".h5")):
-        if not Path(src).exists():
-            raise FileNotFoundError(
-                f"full_replay needs the expert's training data at {src}; write it with "
-                f"`python -m recipes.mujoco.experts --env {cfg.env} --algo sac --steps N` (it saves the SAC "
-                "replay buffer there), or point Config.replay_source / --replay-source at a D4RL-style file "
-                "or a Minari dataset ID"
-            )
-        return load_hdf5(src)
-    return load_minari(src)
+    if src.endswith((".hdf5", ".h5")) and not Path(src).exists():
+        raise FileNotFoundError(
+            f"full_replay needs the expert's training data at {src}; write it with "
+            f"`python -m recipes.mujoco.experts --env {cfg.env} --algo sac --steps N` (it saves the SAC "
+            "replay buffer there), or point Config.replay_source / --replay-source at a D4RL-style file "
+            "or a Minari dataset ID"
+        )
+    return load_source(src)
 
 
 def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, list[L.Callback]]:
@@ -284,7 +282,7 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
         train_set = TensorDictDataset(data.oracle_expert())
     else:
         train_set = make_union(data.expert, data.supplementary, is_corrupted=data.is_corrupted)
-        if cfg.resample and cfg.method in ("iswbc", "iswbc_xfit"):
+        if cfg.resample:  # checked above: an ISW-BC method
             weighted = ImportanceWeightedSampler(torch.ones(len(train_set)), num_samples=cfg.eval_every * cfg.batch_size,
                                                  seed=cfg.seed)  # fmt: skip
         if cfg.method == "iswbc":
@@ -334,7 +332,7 @@ def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str 
     cfg = resolve(cfg)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     data = load_data(cfg)
-    expert_return, random_return = anchors(cfg)  # before training: a missing anchor costs nothing
+    expert_return, random_return = anchors(cfg, data)  # before training: a missing anchor costs nothing
     module, loader, callbacks = build(cfg, data)
     evaluator = EvalCallback(cfg.env, cfg.eval_every, cfg.eval_episodes)
     log = make_logger(logger, log_dir, name="mujoco", version=run_name(cfg))

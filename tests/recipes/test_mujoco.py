@@ -516,7 +516,7 @@ def test_own_data_on_a_task_whose_actions_are_not_unit_box(tmp_path):
     with torch.no_grad():
         module.policy.mean.bias.fill_(50.0)  # tanh saturates: the largest action the policy can play
     assert module.act(np.zeros((2, 3), np.float32)) == pytest.approx(np.full((2, 1), 2.0), abs=1e-4)
-    expert_return, random_return = anchors(cfg)
+    expert_return, random_return = anchors(cfg, d)
     assert expert_return == pytest.approx(np.mean([t["reward"].sum() for t in raw]))
     assert np.isfinite(random_return) and random_return < 0  # Pendulum's rewards are costs
 
