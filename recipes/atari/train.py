@@ -89,7 +89,8 @@ class Config:
     iswbc_l2: float = 1e-4
     """L2 coefficient on the policy weights, in ISW-BC runs only (as the published code)."""
     hidden_sizes: tuple[int, ...] | None = None
-    """Discriminator head widths; ``None``: ``()`` (depth 1) for full replay, ``(1024, 1024)`` for noisy expert."""
+    """Discriminator head widths; ``None``: ``()`` (depth 1) for full replay; for noisy expert ``(1024, 1024)``
+    (ALE, the paper's) or ``(256, 256)`` (MinAtar: scaled by its 128-d features against the Nature CNN's 512)."""
     clip_max: float = 5.0
     clip_min: float | None = None
     """Weights ``<= clip_min`` become 0; ``None``: 0 for full replay, 0.2 for noisy expert (the paper)."""
@@ -203,18 +204,21 @@ class AtariPolicy(L.LightningModule):
 def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
     """The callback that makes ``cfg.method`` out of the plain module (``None`` for BC/NBCU)."""
     noisy = cfg.setting == "noisy_expert"
-    hidden = cfg.hidden_sizes if cfg.hidden_sizes is not None else ((1024, 1024) if noisy else ())
+    # The action's random projection and the noisy-setting head are sized by the policy's features:
+    # the paper's 512 and (1024, 1024) on the Nature CNN's 512, a quarter of that on MinAtar's 128.
+    emb = feature_dim(cfg.suite)
+    hidden = cfg.hidden_sizes if cfg.hidden_sizes is not None else ((2 * emb, 2 * emb) if noisy else ())
     clip_min = cfg.clip_min if cfg.clip_min is not None else (0.2 if noisy else 0.0)
     common = dict(input_key="obs", target_key="action", batch_size=cfg.batch_size, seed=cfg.seed)
     if cfg.method == "iswbc":
         return DiscriminatorCallback(
             data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=512, hidden_sizes=hidden, shared_backbone=True, schedule="joint", estimator="paper",
+            embedding_dim=emb, hidden_sizes=hidden, shared_backbone=True, schedule="joint", estimator="paper",
             clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
         )  # fmt: skip
     if cfg.method == "iswbc_cnn":
         torch.manual_seed(cfg.seed + 1)
-        disc = Discriminator(feature_dim(cfg.suite), RandomProjectionEmbedding(data.num_actions, 512, seed=cfg.seed), hidden,
+        disc = Discriminator(feature_dim(cfg.suite), RandomProjectionEmbedding(data.num_actions, emb, seed=cfg.seed), hidden,
                              encoder=make_encoder(cfg.suite, in_channels(data)))  # fmt: skip
         return DiscriminatorCallback(
             data.expert, data.union, **common, discriminator=disc, schedule="joint", estimator="paper",
@@ -231,13 +235,13 @@ def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
         s0 = data.union.all.__getitems__(data.union.all.initial_indices())["obs"]
         return DemoDICECallback(
             data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=512, hidden_sizes=hidden, shared_backbone=True, init_key=None, initial_states=s0,
+            embedding_dim=emb, hidden_sizes=hidden, shared_backbone=True, init_key=None, initial_states=s0,
             optimizer_kwargs={"lr": cfg.lr}, **cfg.extra,
         )  # fmt: skip
     if cfg.method == "dwbc":
         return DWBCCallback(
             data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=512, shared_backbone=True, **cfg.extra,
+            embedding_dim=emb, shared_backbone=True, **cfg.extra,
         )  # fmt: skip
     return None
 
