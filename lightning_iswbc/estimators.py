@@ -589,7 +589,8 @@ class FactorisedClassifierRatio(RatioEstimator):
     Round 0 fits, for every fold ``k`` at once, a classifier ``p_E`` on the trusted samples outside
     fold ``k`` (and with ``channel=False`` a classifier ``p_U`` on all union samples outside it). Each refinement round
     refits ``p_E`` on the union outside fold ``k``, drawn ∝ the previous round's weights (trusted
-    samples at weight 1, weights below ``select_below`` dropped): with more clean data ``p_E``
+    samples at weight 1, weights below ``select_below`` dropped), or on all of it with the
+    channel's forward-corrected loss (``refine``): with more clean data ``p_E``
     knows the clean labels better, and the ratio sharpens. A refinement round's sampling weights
     come from members that saw the other folds, so from round 1 on a sample's weight depends on
     its own fold only through the *other* samples' weights (never through a model fitted on it).
@@ -618,6 +619,17 @@ class FactorisedClassifierRatio(RatioEstimator):
             training loss are overconfident, which turns every hard clean sample into a
             "contradiction" and drops it.
         channel: model ``p_U`` as ``p_E`` through a fitted label-noise channel (above).
+        refine: how a refinement round refits ``p_E``. ``"weighted"`` (the only one without the
+            channel): on the union drawn ∝ the previous round's weights, those under
+            ``select_below`` dropped. ``"forward"``: on the whole union, each supplementary label
+            scored through the previous round's channel (``log Σ_y p_E(y|x) T[y, ỹ]``, the
+            forward-corrected loss) and each trusted label directly: nothing is dropped, so a
+            cluster of systematically flipped labels that round 0's heads misread cannot teach
+            ``p_E`` the flip (under the channel, the cluster's other labels are likely only under
+            the right class). ``"auto"`` (the default with the channel): round 1 fits both and
+            keeps the one with the lower held-out union log-loss (the round criterion), later
+            rounds are weighted. Digits, 3 seeds: weighted wins under symmetric noise, forward
+            under pair-flip 60% (``recipes/digits/README.md``).
         marginal: keyword arguments of that marginal :class:`CrossFitDiscriminator`.
     """
 
@@ -626,9 +638,15 @@ class FactorisedClassifierRatio(RatioEstimator):
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 64,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
                  select_below: float = 0.5, clip: float = 10.0, marginal_power: float = 0.0,
-                 calibrate: bool = False, channel: bool = True,
+                 calibrate: bool = False, channel: bool = True, refine: str | None = None,
                  marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
         super().__init__()
+        refine = refine or ("auto" if channel else "weighted")
+        if refine not in ("auto", "forward", "weighted"):
+            raise ValueError(f"`refine` should be 'auto', 'forward' or 'weighted', got {refine!r}")
+        if refine != "weighted" and not channel:
+            raise ValueError(f"`refine={refine!r}` reads the union's labels through the label-noise channel; "
+                             "with `channel=False` use `refine='weighted'`")  # fmt: skip
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
             raise ValueError(f"`rounds` should be >= 0 and `refine_steps` >= 1, got {rounds} and {refine_steps}")
@@ -637,20 +655,34 @@ class FactorisedClassifierRatio(RatioEstimator):
         self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
         self.select_below, self.clip, self.marginal_power = select_below, clip, marginal_power
-        self.calibrate, self.channel = calibrate, channel
+        self.calibrate, self.channel, self.refine = calibrate, channel, refine
         self.channel_matrix: Tensor | None = None
         self._label_counts: Tensor | None = None  # the union's label counts, read by the channel's first pass
         self.temperatures = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.marginal = CrossFitDiscriminator(use_target=False, **(marginal or {}))
         self.round_logloss: list[float] = []
+        self.refined: list[str] = []  # each refinement round's kind ("weighted" or "forward")
 
-    def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, weights: Sequence[Tensor], steps: int) -> None:
+    def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, weights: Sequence[Tensor], steps: int,
+                   log_channel: Tensor | None = None) -> None:  # fmt: skip
+        """Cross-entropy steps on draws ∝ ``weights``; with ``log_channel`` (``log T``), the union's
+        supplementary samples are scored through the channel (``log Σ_y p_E(y|x) T[y, ỹ]``: the
+        forward-corrected loss) and the trusted ones directly."""
         assert ctx.num_classes is not None
+        c = ctx.num_classes
+        is_e = ctx.union.is_expert
         for _ in range(steps):
             idx = ens.draw(weights, self.batch_size, ens.generator(ens.steps_done))
             x, y = _batch(ctx, idx)
-            logits = ens.net(x)
-            ens.step(nn.functional.cross_entropy(logits.reshape(-1, ctx.num_classes), y.reshape(-1).long()))
+            logits = ens.net(x).reshape(-1, c)
+            y = y.reshape(-1).long()
+            if log_channel is None:
+                ens.step(nn.functional.cross_entropy(logits, y))
+                continue
+            lp = torch.log_softmax(logits, -1)
+            clean = lp.gather(1, y[:, None]).squeeze(1)
+            noisy = torch.logsumexp(lp + log_channel[:, y].T, dim=1)
+            ens.step(-torch.where(is_e[idx.reshape(-1)].to(lp.device), clean, noisy).mean())
 
     def _log_probs(self, ens: _FoldEnsemble, ctx: FitContext) -> Tensor:
         """``[M, n, len(temperatures)]``: every member's ``log p(y|x)`` at every temperature."""
@@ -706,21 +738,33 @@ class FactorisedClassifierRatio(RatioEstimator):
         temps, channels, trusted_losses = [t_e], [self.channel_matrix], [trusted_loss]
         best_logr, best_loss = logr, loss
         self.round_logloss = [best_loss]
+        self.refined = []
         for r in range(self.rounds):
             w = logr.exp().clamp(max=self.clip)
             w = torch.where(w >= self.select_below, w, torch.zeros_like(w))
             w = torch.where(is_e_d, torch.ones_like(w), w).cpu()
-            refit = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
-                                  self.weight_decay, tag=base + 4 + r)  # fmt: skip
-            refit.split = heads.split  # same folds: a sample's p_E and p_U never saw it
-            self._fit_heads(ctx, refit, [w], self.refine_steps)
-            if self.channel:
-                logr, _, loss, trusted_loss, t_r = self._channel_ratio(ctx, refit, is_e)
-            else:
-                assert lp_u is not None
-                lp_e, t_r = self._calibrated(refit, self._log_probs(refit, ctx), 0, is_e_d)
-                logr, loss = lp_e - lp_u, float(-lp_e[is_e_d].mean())
-                trusted_loss = loss
+            kinds = [self.refine] if self.refine != "auto" else ["weighted", "forward"] if r == 0 else ["weighted"]
+            log_t = None if self.channel_matrix is None else self.channel_matrix.to(ctx.device).clamp_min(1e-12).log()
+            tries = []
+            for kind in kinds:
+                refit = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
+                                      self.weight_decay, tag=base + 4 + r)  # fmt: skip
+                refit.split = heads.split  # same folds: a sample's p_E and p_U never saw it
+                if kind == "forward":  # the whole union, its labels read through the last round's channel
+                    assert log_t is not None
+                    self._fit_heads(ctx, refit, [torch.ones(len(w))], self.refine_steps, log_channel=log_t)
+                else:
+                    self._fit_heads(ctx, refit, [w], self.refine_steps)
+                if self.channel:
+                    tries.append((*self._channel_ratio(ctx, refit, is_e), self.channel_matrix, kind))
+                else:
+                    assert lp_u is not None
+                    lp_e, t_r = self._calibrated(refit, self._log_probs(refit, ctx), 0, is_e_d)
+                    loss = float(-lp_e[is_e_d].mean())
+                    tries.append((lp_e - lp_u, lp_e - lp_u, loss, loss, t_r, None, kind))  # (in-fold unused)
+            # With refine="auto", round 1's two refits compete on the union's held-out log-loss.
+            logr, _, loss, trusted_loss, t_r, self.channel_matrix, kind = min(tries, key=lambda t: t[2])
+            self.refined.append(kind)
             temps.append(t_r)
             trusted_losses.append(trusted_loss)
             channels.append(self.channel_matrix)
@@ -738,6 +782,7 @@ class FactorisedClassifierRatio(RatioEstimator):
         if self.channel and self.channel_matrix is not None:
             self.diagnostics["disc/channel_clean_fraction"] = self._clean_fraction()
             self.diagnostics["disc/heldout_union_logloss"] = best_loss
+            self.diagnostics["disc/forward_refits"] = float(self.refined[:kept].count("forward"))
         else:
             self.diagnostics["disc/temperature_union"] = t_u
         if self.marginal_power > 0:
@@ -790,7 +835,7 @@ class FactorisedClassifierRatio(RatioEstimator):
         return float((freq / freq.sum() * self.channel_matrix.diag()).sum())
 
     def state_dict(self) -> dict[str, Any]:
-        state = {**super().state_dict(), "round_logloss": list(self.round_logloss)}
+        state = {**super().state_dict(), "round_logloss": list(self.round_logloss), "refined": list(self.refined)}
         if self.channel_matrix is not None:
             state["channel_matrix"] = self.channel_matrix.tolist()
         return state
@@ -798,6 +843,7 @@ class FactorisedClassifierRatio(RatioEstimator):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.round_logloss = list(state.get("round_logloss", []))
+        self.refined = list(state.get("refined", []))
         if "channel_matrix" in state:
             self.channel_matrix = torch.tensor(state["channel_matrix"])
 

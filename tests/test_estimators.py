@@ -157,7 +157,8 @@ def test_factorised_finds_label_noise_and_reports_honest_diagnostics(channel: bo
     assert m["weights/auc_clean_vs_corrupted"] > 0.9
     d = est.diagnostics
     common = {"disc/heldout_trusted_logloss", "disc/rounds_kept", "disc/memorisation", "disc/temperature_expert"}
-    extra = {"disc/channel_clean_fraction", "disc/heldout_union_logloss"} if channel else {"disc/temperature_union"}
+    extra = ({"disc/channel_clean_fraction", "disc/heldout_union_logloss", "disc/forward_refits"} if channel
+             else {"disc/temperature_union"})  # fmt: skip
     assert set(d) == common | extra
     assert math.isfinite(d["disc/heldout_trusted_logloss"]) and d["disc/rounds_kept"] in (0.0, 1.0)
     assert len(est.round_logloss) == 2
@@ -168,6 +169,43 @@ def test_factorised_finds_label_noise_and_reports_honest_diagnostics(channel: bo
         restored = FactorisedClassifierRatio(channel=True)
         restored.load_state_dict(est.state_dict())
         assert restored.channel_matrix is not None and torch.equal(restored.channel_matrix, est.channel_matrix)
+
+
+def pair_flip_with_an_untrusted_mode(seed: int = 0, n_e: int = 60,
+                                     n_s: int = 900) -> tuple[dict, dict, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Three classes on a line; half of class 0 sits in a second mode above class 1 where no trusted
+    sample is; 60% of the supplementary labels flipped k -> k+1 (mod 3). Returns the second mode's mask."""
+    g = torch.Generator().manual_seed(seed)
+    centres, far = torch.tensor([[0.0, 0.0], [4.0, 0.0], [8.0, 0.0]]), torch.tensor([4.0, 4.0])
+
+    def draw(n: int, with_far: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        y = torch.randint(3, (n,), generator=g)
+        x = centres[y] + 0.7 * torch.randn(n, 2, generator=g)
+        mode = (y == 0) & (torch.rand(n, generator=g) < 0.5) & with_far
+        x[mode] = far + 0.7 * torch.randn(int(mode.sum()), 2, generator=g)
+        return x, y, mode
+
+    (xe, ye, _), (xs, ys, mode) = draw(n_e, False), draw(n_s, True)
+    bad = torch.rand(n_s, generator=g) < 0.6
+    return {"obs": xe, "action": ye}, {"obs": xs, "action": (ys + bad.long()) % 3}, bad, mode
+
+
+def test_forward_refinement_does_not_learn_a_flip_the_trusted_set_cannot_see() -> None:
+    # Round 0's trusted-only heads read the untrusted mode of class 0 as class 1. Refitted on the
+    # union drawn by those weights ("weighted"), the heads keep its flipped labels (1) and learn
+    # the flip; the forward-corrected refit reads the mode's labels (40% 0, 60% 1) through the
+    # channel, which makes them likely only as class 0, and drops the flipped ones there.
+    expert, supp, bad, mode = pair_flip_with_an_untrusted_mode()
+    n_e = len(expert["obs"])
+    contrast = {}
+    for refine in ("weighted", "forward"):
+        est = FactorisedClassifierRatio(folds=4, steps=200, refine_steps=200, rounds=2, batch_size=32, hidden_sizes=(32,),
+                                        refine=refine)  # fmt: skip
+        w = fit_weights(expert, supp, est, bad=bad, target_embedding="onehot", num_classes=3).weights
+        assert w is not None
+        w = w[n_e:]
+        contrast[refine] = float(w[mode & ~bad].mean() / w[mode & bad].mean())
+    assert contrast["forward"] > 10 and contrast["weighted"] < 5, contrast
 
 
 def test_label_channel_is_recovered_from_clean_posteriors() -> None:
@@ -284,6 +322,12 @@ def test_factorised_on_continuous_targets_says_what_to_use() -> None:
     expert = {"obs": torch.randn(8, 2, generator=g), "action": torch.randn(8, 1, generator=g)}
     with pytest.raises(ValueError, match="use 'conditional'"):
         fit_weights(expert, expert, FactorisedClassifierRatio(folds=2, steps=2), target_embedding="identity")
+    with pytest.raises(ValueError, match="`refine` should be 'auto', 'forward' or 'weighted'"):
+        FactorisedClassifierRatio(refine="both")
+    with pytest.raises(ValueError, match="with `channel=False` use `refine='weighted'`"):
+        FactorisedClassifierRatio(channel=False, refine="forward")
+    assert FactorisedClassifierRatio(channel=False).refine == "weighted"
+    assert FactorisedClassifierRatio().refine == "auto"
 
 
 def test_early_stopping_keeps_the_step_with_the_best_heldout_auc() -> None:

@@ -68,7 +68,11 @@ class Config:
     refine_steps: int = 1000
     """ISW-BC: steps of each refinement round of p_E."""
     rounds: int = 3
-    """ISW-BC: at most this many refinement rounds (the one kept is chosen on held-out trusted labels)."""
+    """ISW-BC: at most this many refinement rounds (the one kept: the union's labels most likely held out)."""
+    refine: str = "auto"
+    """ISW-BC: how a round refits p_E: ``auto`` (round 1 tries both, the held-out union log-loss
+    picks), ``weighted`` (the weighted union, low weights dropped) or ``forward`` (the whole union,
+    its labels read through the noise channel)."""
     delta: float = 0.5
     """ISW-BC (default estimator): weights below this are dropped (the paper's δ)."""
     disc_steps: int = 300
@@ -167,7 +171,8 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
     elif method in ("nbcu", "iswbc", "iswbc_paper"):
         train = make_union(expert, supp, is_corrupted=flags)
         if method == "iswbc":  # the library's default: the cross-fitted factorised estimator
-            est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds)
+            est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds,
+                                            refine=cfg.refine)  # fmt: skip
             disc = DiscriminatorCallback(expert, train, target_embedding="onehot", num_classes=10, estimator=est,
                                          clip_max=cfg.clip_max, delta=cfg.delta, seed=seed)  # fmt: skip
             callbacks.append(disc)
@@ -204,6 +209,9 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
         m = disc.weight_metrics()
         row |= {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"], "mean_w_clean": m["weights/mean_clean"],
                 "mean_w_corrupted": m["weights/mean_corrupted"], "auc_clean_vs_corrupted": m["weights/auc_clean_vs_corrupted"]}
+        if method == "iswbc":  # which refinement the union criterion kept, and the round
+            diag = est.diagnostics
+            row |= {"rounds_kept": diag.get("disc/rounds_kept", ""), "forward_refits": diag.get("disc/forward_refits", "")}
         if suspects and disc.weights is not None:
             union = train
             assert isinstance(union, UnionDataset)
