@@ -20,6 +20,7 @@ hidden: 256
 estimator_steps: 500
 refine_steps: 1000
 rounds: 3
+refine: auto
 delta: 0.5
 disc_steps: 300
 disc_lr: 0.001
@@ -28,8 +29,8 @@ disc_weight_decay: 0.0001
 clip_max: 10.0
 disc_input: classifier
 refresh_every: 10
-out: runs/digits_channel
+out: runs/digits_auto
 jobs: 1
-progress: true
+progress: false
 verbose: false
-logger: none
+logger: csv
