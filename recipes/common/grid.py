@@ -84,9 +84,14 @@ def _call(fn: Callable[..., Any], *args: Any) -> tuple[bool, Any]:
         return False, f"{type(err).__name__}: {err}"
 
 
-def pending(cells: Sequence[Cell], out: Path) -> list[Cell]:
-    """The cells without a result; raises :class:`MixedGridError` if a finished one differs."""
+def pending(cells: Sequence[Cell], out: Path, legacy: dict[str, Any] | None = None) -> list[Cell]:
+    """The cells without a result; raises :class:`MixedGridError` if a finished one differs.
+
+    A setting a finished run does not record is not compared (so adding a field whose default
+    keeps the old behaviour does not stop old grids), unless ``legacy`` says what runs made
+    before it had: ``{"refine": "weighted"}`` when a new field's default changed the behaviour."""
     todo = []
+    legacy = _jsonable(legacy or {})
     for c in cells:
         path = _path(out, c)
         if not path.exists():
@@ -94,6 +99,7 @@ def pending(cells: Sequence[Cell], out: Path) -> list[Cell]:
             continue
         saved = json.loads(path.read_text())
         done = saved.get("settings", saved.get("config", {}))  # "config": the MuJoCo grid's files before this runner
+        done = {**legacy, **done}
         want = _jsonable(c.settings)
         diff = [k for k, v in want.items() if k in done and done[k] != v]
         if diff:
@@ -105,7 +111,7 @@ def pending(cells: Sequence[Cell], out: Path) -> list[Cell]:
 
 def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str | Path, *, jobs: int = 1,
              progress: bool = True, verbose: bool = False, line: Callable[[dict[str, Any]], str] | None = None,
-             ) -> tuple[list[dict[str, Any]], int]:  # fmt: skip
+             legacy: dict[str, Any] | None = None) -> tuple[list[dict[str, Any]], int]:  # fmt: skip
     """Run the cells not yet done under ``out`` and return (every cell's row, failures).
 
     Args:
@@ -117,6 +123,7 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
             where stdout is not a terminal (a log file) or without the bar.
         verbose: Lightning's own output for every run.
         line: what to say about a finished run, after its label.
+        legacy: what finished runs that predate a setting had (see :func:`pending`).
 
     Returns:
         The rows of every cell with a result (old ones included) in cell order, and how many
@@ -127,7 +134,7 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
     names = [c.name for c in cells]
     if len(set(names)) != len(names):
         raise ValueError("two cells of the grid have the same name")
-    todo = pending(cells, out)
+    todo = pending(cells, out, legacy)
     print(f"{len(todo)} runs to do, {len(cells) - len(todo)} done already ({jobs} at a time)", flush=True)
     failed = 0
     if todo:

@@ -261,11 +261,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     same = {k: v for k, v in asdict(cfg).items() if k not in ("settings", "methods", "seeds")}
     cells = [Cell(f"{k}_{r}-{m}-s{seed}", f"{k}:{r} {m} seed {seed}",
                   (m, k, r, seed, cfg, str(out), opts.logger, opts.verbose, m == "iswbc" and seed == cfg.seeds[0]),
-                  {**same, "setting": f"{k}:{r}", "method": m, "seed": seed})
+                  {**{k_: v for k_, v in same.items() if m == "iswbc" or k_ != "refine"},
+                   "setting": f"{k}:{r}", "method": m, "seed": seed})
              for k, r in settings for seed in cfg.seeds for m in cfg.methods]  # fmt: skip
     with quiet_lightning(opts.verbose):
+        # ISW-BC runs finished before `refine` existed refined by weights only: not this default's.
         rows, _ = run_grid(cells, run_one, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
-                           line=lambda r: f"accuracy {100 * float(r['accuracy']):.1f}%")  # type: ignore[arg-type]  # fmt: skip
+                           line=lambda r: f"accuracy {100 * float(r['accuracy']):.1f}%",  # type: ignore[arg-type]
+                           legacy={"refine": "weighted"})  # fmt: skip
     write_csv(out / "results.csv", rows)
     table = summarize(rows, cfg)
     write_markdown(out / "results.md", table)

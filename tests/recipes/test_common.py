@@ -88,6 +88,11 @@ def test_grid_resumes_refuses_mixing_and_runs_in_processes(tmp_path: Path, capsy
     assert "0 runs to do, 3 done already" in capsys.readouterr().out and len(rows) == 3
     with pytest.raises(MixedGridError, match=r"other settings \(scale=1\) than this grid's \(scale=2\)"):
         run_grid([Cell("x0", "x=0", (0,), {"scale": 2})], _square, tmp_path, progress=False)
+    # A setting the finished runs predate is not compared, unless `legacy` says what they had.
+    new_field = [Cell("x0", "x=0", (0,), {"scale": 1, "refine": "auto"})]
+    assert len(run_grid(new_field, _square, tmp_path, progress=False)[0]) == 1
+    with pytest.raises(MixedGridError, match=r"other settings \(refine='weighted'\) than this grid's \(refine='auto'\)"):
+        run_grid(new_field, _square, tmp_path, progress=False, legacy={"refine": "weighted"})
     more = [*cells, Cell("x3", "x=3", (3,), {"scale": 1}), Cell("x4", "x=4", (4,), {"scale": 1})]
     rows, failed = run_grid(more, _square, tmp_path, jobs=2, progress=False)
     assert failed == 0 and [r["y"] for r in rows] == [0, 1, 4, 9, 16]
