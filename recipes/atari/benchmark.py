@@ -49,7 +49,7 @@ PAPER = dict(steps=200_000, batch_size=256, first=100_000, eval_episodes=10, eva
 # MinAtar (10x10 states, a ~130k-parameter CNN): a first guess at the budget, not yet shown to make BC learn
 # the expert (pass --steps / --batch-size for the table); evaluation as the
 # DQN's greedy scores in scores.json (20 episodes of at most 10k steps).
-MINATAR = dict(steps=5000, batch_size=128, first=None, eval_episodes=20, eval_max_steps=10_000)
+MINATAR = dict(steps=10_000, batch_size=128, first=None, eval_episodes=20, eval_max_steps=10_000)
 MINATAR_METHODS = "bc,nbcu,iswbc,iswbc_xfit,demodice,dwbc,oracle"
 # The paper's Table 3 (raw scores), for the README's side-by-side table.
 PAPER_TABLE3 = {
