@@ -681,7 +681,7 @@ class FactorisedClassifierRatio(RatioEstimator):
                 continue
             lp = torch.log_softmax(logits, -1)
             clean = lp.gather(1, y[:, None]).squeeze(1)
-            noisy = torch.logsumexp(lp + log_channel[:, y].T, dim=1)
+            noisy = through_channel(lp, log_channel, y)
             ens.step(-torch.where(is_e[idx.reshape(-1)].to(lp.device), clean, noisy).mean())
 
     def _log_probs(self, ens: _FoldEnsemble, ctx: FitContext) -> Tensor:
@@ -820,7 +820,7 @@ class FactorisedClassifierRatio(RatioEstimator):
         self._label_counts = torch.bincount(y.cpu(), minlength=c)
 
         def ratio(lpx: Tensor) -> tuple[Tensor, Tensor]:
-            noisy = torch.logsumexp(lpx + log_t[:, y].T, dim=1)  # log p_U(ỹ|x) under the channel
+            noisy = through_channel(lpx, log_t, y)  # log p_U(ỹ|x) under the channel
             return lpx.gather(1, y[:, None]).squeeze(1) - noisy, noisy
 
         (logr, noisy), (in_logr, _) = ratio(lp), ratio(lp_in)
@@ -1038,6 +1038,12 @@ class MixtureActionRatio(RatioEstimator):
         super().load_state_dict(state)
         self.noise_fraction = float(state.get("noise_fraction", float("nan")))
         self.round_loglik = list(state.get("round_loglik", []))
+
+
+def through_channel(log_p: Tensor, log_t: Tensor, y: Tensor) -> Tensor:
+    """``log Σ_y p(y|x_i) T[y, ỹ_i]`` ``[n]``: the observed labels ``ỹ`` ``[n]`` under clean-label
+    log-probabilities ``log_p`` ``[n, C]`` passed through the channel ``log T`` ``[C, C]``."""
+    return torch.logsumexp(log_p + log_t[:, y].T, dim=1)
 
 
 def fit_label_channel(log_p: Tensor, y: Tensor, iters: int = 100, tol: float = 1e-6, prior: float = 1e-3) -> Tensor:
