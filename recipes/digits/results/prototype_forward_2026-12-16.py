@@ -10,6 +10,7 @@ of clean / corrupted supplementary samples kept. Not part of the recipe; kept so
     python recipes/digits/results/prototype_forward_2026-12-16.py symmetric:0.4,pairflip:0.6 0,1,2 w
     python recipes/digits/results/prototype_forward_2026-12-16.py symmetric:0.4,pairflip:0.6 0,1,2 f
     python recipes/digits/results/prototype_forward_2026-12-16.py symmetric:0.4,pairflip:0.6 0,1,2 fww
+    python recipes/digits/results/prototype_forward_2026-12-16.py symmetric:0.4 0,1,2 www
     python recipes/digits/results/prototype_forward_2026-12-16.py pairflip:0.6 0,1,2 www diag
 """
 import importlib.util, pathlib, sys, torch, numpy as np
