@@ -885,6 +885,12 @@ class MixtureActionRatio(RatioEstimator):
         gate: a state-dependent noise share ``ε(x)`` (else one ``ε`` for all states).
         dof: 0 for Gaussian heads; > 0 for Student-t heads with these degrees of freedom, whose
             heavier tails keep a clean action the heads predict a few scales off on the clean side.
+        outlier: share ``η`` of **single action dimensions** the clean model lets fall anywhere in
+            the box: when the union is scored, each dimension's clean density is
+            ``(1 − η) π_E(a_j|x) + η q_j(a_j)`` (the heads are trained with the plain one), so a
+            clean action with one dimension the heads predict badly loses a factor ``η``, not
+            ``exp(−z²/2)``, while an action noisy in every dimension still loses ``η`` per
+            dimension. 0 (the default): the plain heads.
 
     Example:
         >>> MixtureActionRatio(folds=3, steps=10).name
@@ -895,7 +901,7 @@ class MixtureActionRatio(RatioEstimator):
 
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 256,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
-                 min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0) -> None:  # fmt: skip
+                 min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0, outlier: float = 0.0) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
@@ -904,22 +910,32 @@ class MixtureActionRatio(RatioEstimator):
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
         if dof < 0:
             raise ValueError(f"`dof` should be >= 0 (0: Gaussian), got {dof}")
-        self.min_log_std, self.gate, self.dof = min_log_std, gate, dof
+        if not 0.0 <= outlier < 1.0:
+            raise ValueError(f"`outlier` is a share of action dimensions in [0, 1), got {outlier}")
+        self.min_log_std, self.gate, self.dof, self.outlier = min_log_std, gate, dof, outlier
+        self._log_q_dims: Tensor | None = None  # per-dimension log q_j of the union's action box
         self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.noise_fraction = float("nan")
         self.round_loglik: list[float] = []
 
-    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0) -> Tensor:
+    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0, robust: bool = False) -> Tensor:
         """``log π_E(a|x)`` summed over action dimensions, ``out = [μ, log σ, ...]``: a Gaussian of std
-        ``τσ`` or, with ``dof`` > 0, a Student-t of that scale and ``dof`` degrees of freedom."""
+        ``τσ`` or, with ``dof`` > 0, a Student-t of that scale and ``dof`` degrees of freedom; with
+        ``robust``, each dimension's density mixed with ``q_j`` at the ``outlier`` share."""
         d = a.shape[-1]
         mean, log_std = out[..., :d], out[..., d : 2 * d].clamp(self.min_log_std, 2.0) + math.log(temperature)
         z2 = ((a - mean) / log_std.exp()) ** 2
         if self.dof > 0:
             nu = self.dof
             const = math.lgamma((nu + 1) / 2) - math.lgamma(nu / 2) - 0.5 * math.log(nu * math.pi)
-            return (const - log_std - 0.5 * (nu + 1) * torch.log1p(z2 / nu)).sum(-1)
-        return (-0.5 * z2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+            per_dim = const - log_std - 0.5 * (nu + 1) * torch.log1p(z2 / nu)
+        else:
+            per_dim = -0.5 * z2 - log_std - 0.5 * math.log(2 * math.pi)
+        if robust and self.outlier > 0:
+            assert self._log_q_dims is not None
+            per_dim = torch.logaddexp(per_dim + math.log1p(-self.outlier),
+                                      self._log_q_dims.to(per_dim.device) + math.log(self.outlier))  # fmt: skip
+        return per_dim.sum(-1)
 
     def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, clean: Tensor, steps: int, noisy: Tensor | None) -> None:
         """``steps`` of the Gaussian NLL on draws ∝ ``clean`` and, given ``noisy`` (a ``P(noise)`` per
@@ -982,6 +998,9 @@ class MixtureActionRatio(RatioEstimator):
         d = a0.reshape(1, -1).shape[-1]
         width = 2 * d + (1 if self.gate else 0)
         base = self._fits * 16
+        if self.outlier > 0:  # per-dimension q_j: the union's action box
+            acts = ctx.over_union(lambda b: _xy(ctx, b)[1].reshape(len(b["index"]), -1).float(), ctx.inference_batch_size, d)
+            self._log_q_dims = -(acts.max(0).values - acts.min(0).values).clamp_min(1e-3).log()
         ens = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
                             tag=base + 9)  # fmt: skip
         self._fit_heads(ctx, ens, is_e.float(), self.steps, None)
@@ -995,13 +1014,13 @@ class MixtureActionRatio(RatioEstimator):
             round_best: tuple[float, Tensor, Tensor, float, float] | None = None
             for t in self.temperatures:
                 # The gate is trained from round 1 on; before, one ε fitted by EM.
-                log_pe = self._gaussian(oof, a, t)
+                log_pe = self._gaussian(oof, a, t, robust=True)
                 eps = None if self.gate and r > 0 else self._em_noise(log_pe, log_q, ~is_e_d)
                 lclean, log_pu = self._log_clean(oof, log_pe, log_q, eps)
                 ll = float(log_pu[~is_e_d].mean())
                 if round_best is None or ll > round_best[0]:
                     eps_bar = float(1 - lclean[~is_e_d].exp().mean())
-                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t), log_q, eps)[0]
+                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t, robust=True), log_q, eps)[0]
                     round_best = (ll, lclean, in_lclean, eps_bar, t)
             assert round_best is not None
             self.round_loglik.append(round_best[0])

@@ -36,8 +36,8 @@ from torch.utils.data import DataLoader
 from lightning_iswbc import DiscriminatorCallback, batch_collate, make_union, weighted_mean
 from lightning_iswbc.estimators import ESTIMATORS, make_estimator
 
-COLUMNS = ("ess", "mean_w_trusted", "mean_w_clean", "mean_w_corrupted", "auc_clean_vs_corrupted", "memorisation",
-           "heldout_loss", "seconds")  # fmt: skip
+COLUMNS = ("ess", "mean_w_trusted", "mean_w_clean", "mean_w_corrupted", "auc_clean_vs_corrupted", "dropped_clean",
+           "memorisation", "heldout_loss", "seconds")  # fmt: skip
 
 
 class NullLearner(L.LightningModule):
@@ -92,11 +92,16 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
     diag = getattr(cb.estimator, "diagnostics", {}) if estimator != "paper" else {}
     gauge = next((v for k, v in diag.items() if k.endswith("memorisation")), float("nan"))
     held = next((v for k, v in diag.items() if "heldout" in k), float("nan"))
+    w, corrupted = cb.weights, union.is_corrupted
+    assert w is not None and corrupted is not None
+    clean = ~union.is_expert & ~corrupted
+    # share of the clean supplementary samples an estimator all but drops: weight under half the largest
+    dropped = float((w[clean] < 0.5 * w.max()).float().mean()) if bool(clean.any()) else float("nan")
     return {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"],
             "mean_w_clean": m.get("weights/mean_clean", float("nan")),
             "mean_w_corrupted": m.get("weights/mean_corrupted", float("nan")),
             "auc_clean_vs_corrupted": m.get("weights/auc_clean_vs_corrupted", float("nan")),
-            "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
+            "dropped_clean": dropped, "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]]) -> str:

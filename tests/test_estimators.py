@@ -380,3 +380,39 @@ def test_mixture_on_discrete_targets_says_what_to_use() -> None:
     expert, supp, _ = label_noise_problem()
     with pytest.raises(ValueError, match="continuous actions; for discrete targets use 'factorised'"):
         fit_weights(expert, supp, MixtureActionRatio(folds=3, steps=5, batch_size=8), target_embedding="onehot")
+
+
+def test_mixture_outlier_share_keeps_clean_actions_with_one_bad_dimension() -> None:
+    # 6-D actions. A fifth of the clean actions have one dimension far from the policy's (a hard
+    # clean action: the heads predict it badly); a third of the supplementary actions are uniform
+    # in every dimension. The plain heads drop most of the hard clean ones; a per-dimension outlier
+    # share keeps them and still drops the uniform ones.
+    g = torch.Generator().manual_seed(4)
+    a_mat = torch.randn(4, 6, generator=g)
+
+    def act(x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(x @ a_mat) * 0.8 + 0.03 * torch.randn(len(x), 6, generator=g)
+
+    xe, xs = torch.randn(60, 4, generator=g), torch.randn(1500, 4, generator=g)
+    bad = torch.rand(1500, generator=g) < 1 / 3
+    hard = ~bad & (torch.rand(1500, generator=g) < 0.2)
+    ys = act(xs)
+    dim = torch.randint(0, 6, (1500,), generator=g)
+    ys[hard, dim[hard]] = -ys[hard, dim[hard]].sign() * 0.9  # the other side of the box
+    ys = torch.where(bad[:, None], torch.rand(1500, 6, generator=g) * 2 - 1, ys)
+    expert, supp = {"obs": xe, "action": act(xe)}, {"obs": xs, "action": ys}
+    kept, auc = {}, {}
+    for outlier in (0.0, 0.1):
+        est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32),
+                                 outlier=outlier)  # fmt: skip
+        cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
+        w = cb.weights
+        assert w is not None
+        ws = w[60:]
+        kept[outlier] = float((ws[hard] > 0.5 * w.max()).float().mean())
+        assert float((ws[bad] > 0.5 * w.max()).float().mean()) < 0.05  # the uniform actions stay dropped
+        auc[outlier] = cb.weight_metrics()["weights/auc_clean_vs_corrupted"]
+    assert kept[0.0] < 0.2 and kept[0.1] > 0.7  # measured: 0.02 and 0.86
+    assert auc[0.0] < 0.95 < auc[0.1]  # measured: 0.90 and 0.98
+    with pytest.raises(ValueError, match="`outlier` is a share of action dimensions in"):
+        MixtureActionRatio(outlier=1.0)
