@@ -890,7 +890,11 @@ class MixtureActionRatio(RatioEstimator):
             ``(1 − η) π_E(a_j|x) + η q_j(a_j)`` (the heads are trained with the plain one), so a
             clean action with one dimension the heads predict badly loses a factor ``η``, not
             ``exp(−z²/2)``, while an action noisy in every dimension still loses ``η`` per
-            dimension. 0 (the default): the plain heads.
+            dimension. 0 (the default): the plain heads. Not chosen by a held-out criterion (the
+            union's held-out likelihood prefers 0 or 0.05 to 0.2 on MuJoCo tasks); measured in
+            recipes/mujoco/README.md. On few action dimensions it also calls noise clean: with
+            2-D actions a uniform action that matches the policy in one dimension looks like a
+            clean one with the other dimension off.
 
     Example:
         >>> MixtureActionRatio(folds=3, steps=10).name
