@@ -890,11 +890,16 @@ class MixtureActionRatio(RatioEstimator):
             ``(1 − η) π_E(a_j|x) + η q_j(a_j)`` (the heads are trained with the plain one), so a
             clean action with one dimension the heads predict badly loses a factor ``η``, not
             ``exp(−z²/2)``, while an action noisy in every dimension still loses ``η`` per
-            dimension. 0 (the default): the plain heads. Not chosen by a held-out criterion (the
-            union's held-out likelihood prefers 0 or 0.05 to 0.2 on MuJoCo tasks); measured in
-            recipes/mujoco/README.md. On few action dimensions it also calls noise clean: with
-            2-D actions a uniform action that matches the policy in one dimension looks like a
-            clean one with the other dimension off.
+            dimension. 0 (the default): the plain heads. On few action dimensions a fixed share
+            also calls noise clean (with 2-D actions a uniform action that matches the policy in
+            one dimension looks like a clean one with the other dimension off), so ``"auto"``
+            takes, at each std temperature, the largest share of (0.2, 0.1, 0.05, 0.02, 0.01, 0)
+            under which at most ``max_leak`` more of the uniform actions drawn at the supplementary
+            states come out clean (``P(clean) > 0.5``) than with the plain heads: a check against
+            the model's own noise, no corruption flag. (The union's held-out likelihood cannot choose it: it prefers 0 or
+            0.05 to 0.2 on MuJoCo tasks where 0 drops 14–29% of the clean transitions.)
+        max_leak: the share of uniform actions ``outlier="auto"`` lets pass as clean beyond the
+            plain heads'.
 
     Example:
         >>> MixtureActionRatio(folds=3, steps=10).name
@@ -905,7 +910,8 @@ class MixtureActionRatio(RatioEstimator):
 
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 256,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
-                 min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0, outlier: float = 0.0) -> None:  # fmt: skip
+                 min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0, outlier: float | str = 0.0,
+                 max_leak: float = 0.01) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
@@ -914,18 +920,22 @@ class MixtureActionRatio(RatioEstimator):
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
         if dof < 0:
             raise ValueError(f"`dof` should be >= 0 (0: Gaussian), got {dof}")
-        if not 0.0 <= outlier < 1.0:
-            raise ValueError(f"`outlier` is a share of action dimensions in [0, 1), got {outlier}")
+        if outlier != "auto" and not (isinstance(outlier, (int, float)) and 0.0 <= outlier < 1.0):
+            raise ValueError(f"`outlier` is a share of action dimensions in [0, 1) or 'auto', got {outlier!r}")
+        if not 0.0 < max_leak < 1.0:
+            raise ValueError(f"`max_leak` should be in (0, 1), got {max_leak}")
+        self.max_leak = max_leak
+        self.outlier_grid = (0.2, 0.1, 0.05, 0.02, 0.01)
         self.min_log_std, self.gate, self.dof, self.outlier = min_log_std, gate, dof, outlier
         self._log_q_dims: Tensor | None = None  # per-dimension log q_j of the union's action box
         self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.noise_fraction = float("nan")
         self.round_loglik: list[float] = []
 
-    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0, robust: bool = False) -> Tensor:
+    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0, eta: float = 0.0) -> Tensor:
         """``log π_E(a|x)`` summed over action dimensions, ``out = [μ, log σ, ...]``: a Gaussian of std
         ``τσ`` or, with ``dof`` > 0, a Student-t of that scale and ``dof`` degrees of freedom; with
-        ``robust``, each dimension's density mixed with ``q_j`` at the ``outlier`` share."""
+        ``eta`` > 0 each dimension's density is mixed with ``q_j`` at that share."""
         d = a.shape[-1]
         mean, log_std = out[..., :d], out[..., d : 2 * d].clamp(self.min_log_std, 2.0) + math.log(temperature)
         z2 = ((a - mean) / log_std.exp()) ** 2
@@ -935,10 +945,9 @@ class MixtureActionRatio(RatioEstimator):
             per_dim = const - log_std - 0.5 * (nu + 1) * torch.log1p(z2 / nu)
         else:
             per_dim = -0.5 * z2 - log_std - 0.5 * math.log(2 * math.pi)
-        if robust and self.outlier > 0:
+        if eta > 0:
             assert self._log_q_dims is not None
-            per_dim = torch.logaddexp(per_dim + math.log1p(-self.outlier),
-                                      self._log_q_dims.to(per_dim.device) + math.log(self.outlier))  # fmt: skip
+            per_dim = torch.logaddexp(per_dim + math.log1p(-eta), self._log_q_dims.to(per_dim.device) + math.log(eta))
         return per_dim.sum(-1)
 
     def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, clean: Tensor, steps: int, noisy: Tensor | None) -> None:
@@ -981,6 +990,22 @@ class MixtureActionRatio(RatioEstimator):
         log_pu = torch.logaddexp(lc, ln)
         return lc - log_pu, log_pu
 
+    def _outlier_share(self, out: Tensor, a: Tensor, noise_a: Tensor, t: float, log_q: Tensor, supp: Tensor,
+                       gated: bool) -> float:  # fmt: skip
+        """``outlier`` if fixed; for ``"auto"`` the largest share of the grid under which at most
+        ``max_leak`` more of the uniform actions ``noise_a`` at the supplementary states come out
+        clean than with the plain heads."""
+        if self.outlier != "auto":
+            return float(self.outlier)
+
+        def leak(eta: float) -> float:  # share of the uniform actions called clean
+            eps = None if gated else self._em_noise(self._gaussian(out, a, t, eta), log_q, supp)
+            lclean = self._log_clean(out, self._gaussian(out, noise_a, t, eta), log_q, eps)[0][supp]
+            return float((lclean > math.log(0.5)).float().mean())
+
+        floor = leak(0.0)
+        return next((eta for eta in self.outlier_grid if leak(eta) <= floor + self.max_leak), 0.0)
+
     @staticmethod
     def _em_noise(log_pe: Tensor, log_q: Tensor, supp: Tensor, iters: int = 100) -> float:
         """One ``ε`` maximising the supplementary samples' ``Σ log[(1 − ε) π_E + ε q]`` (EM; concave in ε)."""
@@ -1002,30 +1027,32 @@ class MixtureActionRatio(RatioEstimator):
         d = a0.reshape(1, -1).shape[-1]
         width = 2 * d + (1 if self.gate else 0)
         base = self._fits * 16
-        if self.outlier > 0:  # per-dimension q_j: the union's action box
+        if self.outlier != 0:  # per-dimension q_j: the union's action box
             acts = ctx.over_union(lambda b: _xy(ctx, b)[1].reshape(len(b["index"]), -1).float(), ctx.inference_batch_size, d)
             self._log_q_dims = -(acts.max(0).values - acts.min(0).values).clamp_min(1e-3).log()
         ens = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
                             tag=base + 9)  # fmt: skip
         self._fit_heads(ctx, ens, is_e.float(), self.steps, None)
-        best: tuple[float, Tensor, Tensor, float, float, int] | None = None
+        best: tuple[float, Tensor, Tensor, float, float, float, int] | None = None
         self.round_loglik = []
         for r in range(self.rounds + 1):
             oof, inf, a = self._pass(ctx, ens, width, d)
             is_e_d = is_e.to(a.device)
             lo, hi = a.min(0).values, a.max(0).values
             log_q = -(hi - lo).clamp_min(1e-3).log().sum().expand(len(a))  # uniform on the union's action box
-            round_best: tuple[float, Tensor, Tensor, float, float] | None = None
+            round_best: tuple[float, Tensor, Tensor, float, float, float] | None = None
+            noise_a = lo + (hi - lo) * torch.rand(a.shape, generator=ens.generator(base + 7, r), device="cpu").to(a.device)
             for t in self.temperatures:
+                eta = self._outlier_share(oof, a, noise_a, t, log_q, ~is_e_d, gated=self.gate and r > 0)
                 # The gate is trained from round 1 on; before, one ε fitted by EM.
-                log_pe = self._gaussian(oof, a, t, robust=True)
+                log_pe = self._gaussian(oof, a, t, eta)
                 eps = None if self.gate and r > 0 else self._em_noise(log_pe, log_q, ~is_e_d)
                 lclean, log_pu = self._log_clean(oof, log_pe, log_q, eps)
                 ll = float(log_pu[~is_e_d].mean())
                 if round_best is None or ll > round_best[0]:
                     eps_bar = float(1 - lclean[~is_e_d].exp().mean())
-                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t, robust=True), log_q, eps)[0]
-                    round_best = (ll, lclean, in_lclean, eps_bar, t)
+                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t, eta), log_q, eps)[0]
+                    round_best = (ll, lclean, in_lclean, eps_bar, t, eta)
             assert round_best is not None
             self.round_loglik.append(round_best[0])
             if best is None or round_best[0] > best[0]:
@@ -1040,7 +1067,7 @@ class MixtureActionRatio(RatioEstimator):
             self._fit_heads(ctx, refit, clean, self.refine_steps, 1 - clean if self.gate else None)
             ens = refit
         assert best is not None
-        ll, lclean, in_lclean, eps_bar, t, kept = best
+        ll, lclean, in_lclean, eps_bar, t, eta, kept = best
         self.noise_fraction = eps_bar
         is_e_d = is_e.to(lclean.device)
         shift = -math.log(max(1 - eps_bar, 1e-6))  # P(clean) / (1 − ε̄): clean supplementary samples weigh ~1
@@ -1049,6 +1076,7 @@ class MixtureActionRatio(RatioEstimator):
             "disc/heldout_union_logloss": -ll,
             "disc/rounds_kept": float(kept),
             "disc/std_temperature": t,
+            "disc/outlier_share": eta,
             "disc/memorisation": _gauge(in_lclean, lclean, is_e_d),
         }
         self._fits += 1
@@ -1128,10 +1156,13 @@ def _check_common(folds: int, steps: int, batch_size: int) -> None:
 ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 
 
-def _option(text: str) -> int | float | bool | tuple[int, ...]:
-    """An option's value: ``true``/``false``, ``64x64`` (hidden sizes), an int or a float."""
+def _option(text: str) -> int | float | bool | str | tuple[int, ...]:
+    """An option's value: ``true``/``false``, a word some option takes (``auto``, ``forward``,
+    ``weighted``), ``64x64`` (hidden sizes), an int or a float."""
     if text.lower() in ("true", "false"):
         return text.lower() == "true"
+    if text in ("auto", "forward", "weighted"):
+        return text
     try:
         if "x" in text:
             return tuple(int(t) for t in text.split("x"))

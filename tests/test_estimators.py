@@ -401,8 +401,9 @@ def test_mixture_outlier_share_keeps_clean_actions_with_one_bad_dimension() -> N
     ys[hard, dim[hard]] = -ys[hard, dim[hard]].sign() * 0.9  # the other side of the box
     ys = torch.where(bad[:, None], torch.rand(1500, 6, generator=g) * 2 - 1, ys)
     expert, supp = {"obs": xe, "action": act(xe)}, {"obs": xs, "action": ys}
-    kept, auc = {}, {}
-    for outlier in (0.0, 0.1):
+    kept: dict[float | str, float] = {}
+    auc: dict[float | str, float] = {}
+    for outlier in (0.0, 0.1, "auto"):
         est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32),
                                  outlier=outlier)  # fmt: skip
         cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
@@ -413,6 +414,26 @@ def test_mixture_outlier_share_keeps_clean_actions_with_one_bad_dimension() -> N
         assert float((ws[bad] > 0.5 * w.max()).float().mean()) < 0.05  # the uniform actions stay dropped
         auc[outlier] = cb.weight_metrics()["weights/auc_clean_vs_corrupted"]
     assert kept[0.0] < 0.2 and kept[0.1] > 0.7  # measured: 0.02 and 0.86
+    assert kept["auto"] > 0.6 and auc["auto"] > 0.95  # measured: 0.74 and 0.98 (it chose 0.02)
     assert auc[0.0] < 0.95 < auc[0.1]  # measured: 0.90 and 0.98
     with pytest.raises(ValueError, match="`outlier` is a share of action dimensions in"):
         MixtureActionRatio(outlier=1.0)
+    with pytest.raises(ValueError, match="`max_leak` should be in"):
+        MixtureActionRatio(outlier="auto", max_leak=0.0)
+    assert make_estimator("mixture@outlier=auto").outlier == "auto"  # type: ignore[attr-defined]
+
+
+def test_mixture_auto_outlier_share_stays_off_where_it_would_call_noise_clean() -> None:
+    # 2-D actions: a uniform action matching the policy in one dimension looks like a clean one
+    # with the other dimension off. A fixed share lets such noise pass; "auto" checks uniform
+    # actions against the model and keeps the share small enough that they stay noise.
+    expert, supp, bad = action_noise_problem(n_e=40, n_s=1200, seed=1)
+    kw = dict(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32))
+    fixed, auto = MixtureActionRatio(outlier=0.2, **kw), MixtureActionRatio(outlier="auto", **kw)  # type: ignore[arg-type]
+    err = {}
+    for est in (fixed, auto):
+        fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
+        err[est.outlier] = abs(est.noise_fraction - float(bad.float().mean()))
+    assert err[0.2] > 0.08  # measured: 0.10 (the noise share 0.22 for 0.32)
+    assert err["auto"] < 0.06  # measured: 0.025 (it chose 0.1)
+    assert auto.diagnostics["disc/outlier_share"] < 0.2
