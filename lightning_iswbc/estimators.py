@@ -896,8 +896,9 @@ class MixtureActionRatio(RatioEstimator):
             takes, at each std temperature, the largest share of (0.2, 0.1, 0.05, 0.02, 0.01, 0)
             under which at most ``max_leak`` more of the uniform actions drawn at the supplementary
             states come out clean (``P(clean) > 0.5``) than with the plain heads: a check against
-            the model's own noise, no corruption flag. (The union's held-out likelihood cannot choose it: it prefers 0 or
-            0.05 to 0.2 on MuJoCo tasks where 0 drops 14–29% of the clean transitions.)
+            the model's own noise, no corruption flag. (The union's held-out likelihood cannot
+            choose it: it prefers 0 or 0.05 to 0.2 on MuJoCo tasks where 0 drops 14–29% of the
+            clean transitions.) The check adds about a fifth to the fit's time.
         max_leak: the share of uniform actions ``outlier="auto"`` lets pass as clean beyond the
             plain heads'.
 
