@@ -929,15 +929,15 @@ class MixtureActionRatio(RatioEstimator):
         self.max_leak = max_leak
         self.outlier_grid = (0.2, 0.1, 0.05, 0.02, 0.01)
         self.min_log_std, self.gate, self.dof, self.outlier = min_log_std, gate, dof, outlier
-        self._log_q_dims: Tensor | None = None  # per-dimension log q_j of the union's action box
         self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
         self.noise_fraction = float("nan")
         self.round_loglik: list[float] = []
 
-    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0, eta: float = 0.0) -> Tensor:
+    def _gaussian(self, out: Tensor, a: Tensor, temperature: float = 1.0, eta: float = 0.0,
+                  log_q_dims: Tensor | None = None) -> Tensor:  # fmt: skip
         """``log π_E(a|x)`` summed over action dimensions, ``out = [μ, log σ, ...]``: a Gaussian of std
         ``τσ`` or, with ``dof`` > 0, a Student-t of that scale and ``dof`` degrees of freedom; with
-        ``eta`` > 0 each dimension's density is mixed with ``q_j`` at that share."""
+        ``eta`` > 0 each dimension's density is mixed with ``q_j`` (``log_q_dims`` ``[d]``) at that share."""
         d = a.shape[-1]
         mean, log_std = out[..., :d], out[..., d : 2 * d].clamp(self.min_log_std, 2.0) + math.log(temperature)
         z2 = ((a - mean) / log_std.exp()) ** 2
@@ -948,8 +948,8 @@ class MixtureActionRatio(RatioEstimator):
         else:
             per_dim = -0.5 * z2 - log_std - 0.5 * math.log(2 * math.pi)
         if eta > 0:
-            assert self._log_q_dims is not None
-            per_dim = torch.logaddexp(per_dim + math.log1p(-eta), self._log_q_dims.to(per_dim.device) + math.log(eta))
+            assert log_q_dims is not None, "a per-dimension outlier share needs the box's log q_j"
+            per_dim = torch.logaddexp(per_dim + math.log1p(-eta), log_q_dims + math.log(eta))
         return per_dim.sum(-1)
 
     def _fit_heads(self, ctx: FitContext, ens: _FoldEnsemble, clean: Tensor, steps: int, noisy: Tensor | None) -> None:
@@ -992,8 +992,8 @@ class MixtureActionRatio(RatioEstimator):
         log_pu = torch.logaddexp(lc, ln)
         return lc - log_pu, log_pu
 
-    def _outlier_share(self, out: Tensor, a: Tensor, noise_a: Tensor, t: float, log_q: Tensor, supp: Tensor,
-                       gated: bool) -> float:  # fmt: skip
+    def _outlier_share(self, out: Tensor, a: Tensor, noise_a: Tensor, t: float, log_q_dims: Tensor, log_q: Tensor,
+                       supp: Tensor, gated: bool) -> float:  # fmt: skip
         """``outlier`` if fixed; for ``"auto"`` the largest share of the grid under which at most
         ``max_leak`` more of the uniform actions ``noise_a`` at the supplementary states come out
         clean than with the plain heads."""
@@ -1001,8 +1001,8 @@ class MixtureActionRatio(RatioEstimator):
             return float(self.outlier)
 
         def leak(eta: float) -> float:  # share of the uniform actions called clean
-            eps = None if gated else self._em_noise(self._gaussian(out, a, t, eta), log_q, supp)
-            lclean = self._log_clean(out, self._gaussian(out, noise_a, t, eta), log_q, eps)[0][supp]
+            eps = None if gated else self._em_noise(self._gaussian(out, a, t, eta, log_q_dims), log_q, supp)
+            lclean = self._log_clean(out, self._gaussian(out, noise_a, t, eta, log_q_dims), log_q, eps)[0][supp]
             return float((lclean > math.log(0.5)).float().mean())
 
         floor = leak(0.0)
@@ -1029,9 +1029,6 @@ class MixtureActionRatio(RatioEstimator):
         d = a0.reshape(1, -1).shape[-1]
         width = 2 * d + (1 if self.gate else 0)
         base = self._fits * 16
-        if self.outlier != 0:  # per-dimension q_j: the union's action box
-            acts = ctx.over_union(lambda b: _xy(ctx, b)[1].reshape(len(b["index"]), -1).float(), ctx.inference_batch_size, d)
-            self._log_q_dims = -(acts.max(0).values - acts.min(0).values).clamp_min(1e-3).log()
         ens = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
                             tag=base + 9)  # fmt: skip
         self._fit_heads(ctx, ens, is_e.float(), self.steps, None)
@@ -1041,19 +1038,20 @@ class MixtureActionRatio(RatioEstimator):
             oof, inf, a = self._pass(ctx, ens, width, d)
             is_e_d = is_e.to(a.device)
             lo, hi = a.min(0).values, a.max(0).values
-            log_q = -(hi - lo).clamp_min(1e-3).log().sum().expand(len(a))  # uniform on the union's action box
+            log_q_dims = -(hi - lo).clamp_min(1e-3).log()  # uniform on the union's action box, per dimension
+            log_q = log_q_dims.sum().expand(len(a))
             round_best: tuple[float, Tensor, Tensor, float, float, float] | None = None
             noise_a = lo + (hi - lo) * torch.rand(a.shape, generator=ens.generator(base + 7, r), device="cpu").to(a.device)
             for t in self.temperatures:
-                eta = self._outlier_share(oof, a, noise_a, t, log_q, ~is_e_d, gated=self.gate and r > 0)
+                eta = self._outlier_share(oof, a, noise_a, t, log_q_dims, log_q, ~is_e_d, gated=self.gate and r > 0)
                 # The gate is trained from round 1 on; before, one ε fitted by EM.
-                log_pe = self._gaussian(oof, a, t, eta)
+                log_pe = self._gaussian(oof, a, t, eta, log_q_dims)
                 eps = None if self.gate and r > 0 else self._em_noise(log_pe, log_q, ~is_e_d)
                 lclean, log_pu = self._log_clean(oof, log_pe, log_q, eps)
                 ll = float(log_pu[~is_e_d].mean())
                 if round_best is None or ll > round_best[0]:
                     eps_bar = float(1 - lclean[~is_e_d].exp().mean())
-                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t, eta), log_q, eps)[0]
+                    in_lclean = self._log_clean(inf, self._gaussian(inf, a, t, eta, log_q_dims), log_q, eps)[0]
                     round_best = (ll, lclean, in_lclean, eps_bar, t, eta)
             assert round_best is not None
             self.round_loglik.append(round_best[0])
