@@ -899,7 +899,7 @@ class MixtureActionRatio(RatioEstimator):
             the model's own noise, no corruption flag. (The union's held-out likelihood cannot
             choose it: it prefers 0 or 0.05 to 0.2 on MuJoCo tasks where 0 drops 14–29% of the
             clean transitions.) Its cost was lost in the noise of a shared CPU (MuJoCo fits of
-            160–200 s against 150–230 s with the plain heads).
+            160–205 s against 150–230 s with the plain heads).
         max_leak: the share of uniform actions ``outlier="auto"`` lets pass as clean beyond the
             plain heads'.
 
