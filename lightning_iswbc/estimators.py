@@ -56,6 +56,7 @@ __all__ = [
     "FitContext",
     "FoldSplit",
     "MixtureActionRatio",
+    "ProductRatio",
     "RatioEstimator",
     "fit_label_channel",
     "make_estimator",
@@ -1091,6 +1092,48 @@ class MixtureActionRatio(RatioEstimator):
         self.round_loglik = list(state.get("round_loglik", []))
 
 
+class ProductRatio(RatioEstimator):
+    """``log w = Σ_k log w_k``: the weights of several estimators, fitted on the same union, multiplied.
+
+    Made for ``"conditional*mixture"``: the conditional ratio ``π_E(a|s)/π_U(a|s)`` chooses among
+    clean transitions, and the action-noise mixture's clean posterior, which finds random actions
+    at states of their own where the conditional ratio cannot (it divides the state ratio out),
+    removes the noise. Each part is fitted as it would be alone; the first part's diagnostics keep
+    their names, the others' are written ``disc/<part>/...``.
+
+    Example:
+        >>> make_estimator("conditional*mixture@outlier=0.2").name
+        'conditional*mixture'
+    """
+
+    def __init__(self, *parts: RatioEstimator) -> None:
+        super().__init__()
+        if len(parts) < 2 or not all(isinstance(q, RatioEstimator) for q in parts):
+            raise ValueError(f"ProductRatio multiplies two or more RatioEstimators, got {parts!r}")
+        self.parts = tuple(parts)
+        self.name = "*".join(q.name for q in parts)
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        total: Tensor | None = None
+        self.diagnostics = {}
+        for i, q in enumerate(self.parts):
+            log_w = q.fit(ctx)
+            total = log_w if total is None else total + log_w.to(total.device)
+            for k, v in q.diagnostics.items():
+                self.diagnostics[k if i == 0 else f"disc/{q.name}/{k.removeprefix('disc/')}"] = v
+        self._fits += 1
+        assert total is not None
+        return total
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "parts": [q.state_dict() for q in self.parts]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        for q, st in zip(self.parts, state.get("parts", [])):
+            q.load_state_dict(st)
+
+
 def through_channel(log_p: Tensor, log_t: Tensor, y: Tensor) -> Tensor:
     """``log Σ_y p(y|x_i) T[y, ỹ_i]`` ``[n]``: the observed labels ``ỹ`` ``[n]`` under clean-label
     log-probabilities ``log_p`` ``[n, C]`` passed through the channel ``log T`` ``[C, C]``."""
@@ -1172,8 +1215,9 @@ def _option(text: str) -> int | float | bool | str | tuple[int, ...]:
 
 
 def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
-    """An estimator by name: ``"crossfit"``, ``"conditional"`` or ``"factorised"`` (``"paper"``
-    is the callback's own in-sample discriminator and has no object).
+    """An estimator by name: ``"crossfit"``, ``"conditional"``, ``"factorised"`` or ``"mixture"``
+    (``"paper"`` is the callback's own in-sample discriminator and has no object); names joined
+    by ``*`` multiply their weights (:class:`ProductRatio`), each with its own options.
 
     The name may carry options, ``@``-separated, as a command line writes them:
     ``"conditional@marginal_power=0.5@hidden_sizes=64x64"``.
@@ -1184,6 +1228,8 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
         >>> make_estimator("conditional@marginal_power=0.5@folds=3").marginal_power
         0.5
     """
+    if "*" in name:
+        return ProductRatio(*(make_estimator(part, **kwargs) for part in name.split("*")))
     name, *opts = name.split("@")
     for o in opts:
         key, eq, value = o.partition("=")

@@ -120,14 +120,15 @@ def table(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", default="digits:symmetric:0.4,digits:pairflip:0.6", help="comma-separated data sets")
-    p.add_argument("--estimators", default=",".join(ESTIMATORS), help=f"subset of {','.join(ESTIMATORS)}")
+    p.add_argument("--estimators", default=",".join(ESTIMATORS),
+                   help=f"subset of {','.join(ESTIMATORS)} (a*b: their weights multiplied)")
     p.add_argument("--seeds", default="0")
     p.add_argument("--paper-steps", type=int, default=2000, help="steps of the paper's in-sample discriminator")
     p.add_argument("--out", default="runs/weights", help="folder for results.csv and results.md")
     a = p.parse_args(argv)
     estimators = a.estimators.split(",")
     for e in estimators:
-        if e.split("@")[0] not in ESTIMATORS:
+        if any(part.split("@")[0] not in ESTIMATORS for part in e.split("*")):
             p.error(f"unknown estimator {e!r}; choose from {', '.join(ESTIMATORS)}")
     torch.set_num_threads(1)
     rows = []

@@ -1,7 +1,7 @@
 """Worker for the 2-process DDP test (run as a script; Lightning re-launches it per rank).
 
 Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
-With ISWBC_ESTIMATOR=factorised (or conditional, or mixture: continuous actions and a linear
+With ISWBC_ESTIMATOR=factorised (or conditional, or mixture or product: continuous actions and a linear
 policy) the callback uses that cross-fitted estimator, refitted every epoch, instead of the
 paper's joint discriminator.
 Each rank writes OUT_DIR/rank{r}.pt with the union weights, the indices it trained on per
@@ -23,7 +23,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_noise_problem  # noqa: E402
 
 from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union  # noqa: E402
-from lightning_iswbc.estimators import ConditionalRatio, FactorisedClassifierRatio, MixtureActionRatio  # noqa: E402
+from lightning_iswbc.estimators import (  # noqa: E402
+    ConditionalRatio,
+    FactorisedClassifierRatio,
+    MixtureActionRatio,
+    ProductRatio,
+    RatioEstimator,
+)
 
 
 class SeenRecorder:
@@ -56,12 +62,15 @@ class DrawRecorder(L.Callback):
 
 def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     torch.set_num_threads(1)
-    mixture = os.environ.get("ISWBC_ESTIMATOR") == "mixture"  # continuous actions
+    mixture = os.environ.get("ISWBC_ESTIMATOR") in ("mixture", "product")  # continuous actions
     expert, supp, bad = action_noise_problem() if mixture else label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
     if mixture:
-        est_m = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+        est_m: RatioEstimator = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16,
+                                                   hidden_sizes=(8,))  # fmt: skip
+        if os.environ["ISWBC_ESTIMATOR"] == "product":
+            est_m = ProductRatio(ConditionalRatio(folds=3, steps=20, batch_size=16, hidden_sizes=(8,)), est_m)
         cb = DiscriminatorCallback(expert, union, target_embedding="identity", estimator=est_m, schedule="refresh",
                                    refresh_every_n_epochs=1, sampler=sampler)
     elif os.environ.get("ISWBC_ESTIMATOR") in ("factorised", "conditional"):

@@ -20,6 +20,7 @@ from lightning_iswbc.estimators import (
     FactorisedClassifierRatio,
     FoldSplit,
     MixtureActionRatio,
+    ProductRatio,
     fit_label_channel,
     make_estimator,
 )
@@ -256,17 +257,21 @@ def test_residual_conditional_ratio_finds_wrong_actions_away_from_the_trusted_st
 
 def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None,  # type: ignore[no-untyped-def]
                   name: str = "factorised"):  # fmt: skip
-    expert, supp, bad = action_noise_problem() if name == "mixture" else label_noise_problem()
+    continuous = name in ("mixture", "product")
+    expert, supp, bad = action_noise_problem() if continuous else label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     est = (FactorisedClassifierRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
            if name == "factorised" else
            MixtureActionRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
            if name == "mixture" else
+           ProductRatio(ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,)),
+                        MixtureActionRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,)))
+           if name == "product" else
            ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,), residual=name == "residual"))  # fmt: skip
-    emb = "identity" if name == "mixture" else "onehot"
+    emb = "identity" if continuous else "onehot"
     cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=est, schedule=schedule,
                                refresh_every_n_epochs=2)  # fmt: skip
-    model = TinyRegressor() if name == "mixture" else TinyClassifier()
+    model = TinyRegressor() if continuous else TinyClassifier()
     loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, shuffle=False)
     trainer = quiet_trainer(max_epochs=epochs, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
                             enable_checkpointing=True)  # fmt: skip
@@ -275,7 +280,8 @@ def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = Non
 
 
 @pytest.mark.parametrize(("schedule", "name"), [("pretrain", "factorised"), ("refresh", "factorised"),
-                                                 ("refresh", "conditional"), ("refresh", "residual"), ("refresh", "mixture")])
+                                                 ("refresh", "conditional"), ("refresh", "residual"), ("refresh", "mixture"),
+                                                 ("refresh", "product")])
 def test_estimator_resume_is_exact(tmp_path: Path, schedule: str, name: str) -> None:
     cb_full, model_full = run_resumable(tmp_path / "full", 4, schedule, name=name)
     run_resumable(tmp_path / "part", 3, schedule, name=name)
@@ -437,3 +443,32 @@ def test_mixture_auto_outlier_share_stays_off_where_it_would_call_noise_clean() 
     assert err[0.2] > 0.08  # measured: 0.10 (the noise share 0.22 for 0.32)
     assert err["auto"] < 0.06  # measured: 0.025 (it chose 0.1)
     assert auto.diagnostics["disc/outlier_share"] < 0.2
+
+
+def test_product_multiplies_its_parts_and_finds_noise_the_conditional_ratio_cannot() -> None:
+    # A third of the union's actions are uniform, at states the trusted set never visits: the
+    # conditional ratio divides the state ratio out and cannot see them; the mixture's clean
+    # posterior can, and the product keeps the conditional ratio among the clean transitions.
+    expert, supp, bad = action_noise_problem(n_e=40, n_s=1200, seed=1, shift=3.0)
+    cond_kw = dict(folds=4, steps=300, batch_size=64, hidden_sizes=(32, 32))
+    mix_kw = dict(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32), outlier=0.2)
+    metrics, weights, ests = {}, {}, {}
+    for name, est in [("conditional", ConditionalRatio(**cond_kw)), ("mixture", MixtureActionRatio(**mix_kw)),
+                      ("product", ProductRatio(ConditionalRatio(**cond_kw), MixtureActionRatio(**mix_kw)))]:
+        cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
+        metrics[name], weights[name], ests[name] = cb.weight_metrics(), cb.weights, est
+    # Each part is fitted as it is alone: the product's weights are theirs multiplied.
+    torch.testing.assert_close(weights["product"], weights["conditional"] * weights["mixture"])
+    # Measured: AUC 0.64 (conditional), 0.997 (mixture), 0.95 (product: the conditional ratio's
+    # own noise among the clean transitions stays).
+    assert metrics["conditional"]["weights/auc_clean_vs_corrupted"] < 0.75
+    assert metrics["product"]["weights/auc_clean_vs_corrupted"] > 0.9
+    est = make_estimator("conditional@folds=3*mixture@outlier=0.2")
+    assert isinstance(est, ProductRatio) and est.name == "conditional*mixture"
+    assert est.parts[0].joint.folds == 3 and est.parts[1].outlier == 0.2  # type: ignore[attr-defined]
+    diag = ests["product"].diagnostics
+    assert diag["disc/mixture/outlier_share"] == 0.2 and "disc/joint_memorisation" in diag  # the first part's names kept
+    with pytest.raises(ValueError, match="should be one of"):
+        make_estimator("conditional*magic")
+    with pytest.raises(ValueError, match="two or more"):
+        ProductRatio(ConditionalRatio())
