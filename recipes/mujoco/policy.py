@@ -67,6 +67,21 @@ class TanhGaussian(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
+class BoundedGaussian(TanhGaussian):
+    """``a ~ N(tanh(m(s)), diag(std(s)^2))`` on the action itself: the mean is squashed, the
+    density is not, so an action at the bound ±1 is an ordinary target (no ``atanh``, whose
+    residuals grow without bound as an action nears ±1) and the deterministic action is
+    ``tanh(m(s))`` as for :class:`TanhGaussian`."""
+
+    def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
+        mean, log_std = self(obs)
+        z = (action - torch.tanh(mean)) / log_std.exp()
+        return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+POLICIES = {"tanh_gaussian": TanhGaussian, "bounded_gaussian": BoundedGaussian}
+
+
 class PolicyModule(L.LightningModule):
     """Weighted maximum likelihood of a :class:`TanhGaussian` policy.
 
@@ -96,9 +111,12 @@ class PolicyModule(L.LightningModule):
         hidden: Sequence[int] = (256, 256),
         action_low: np.ndarray | None = None,
         action_high: np.ndarray | None = None,
+        policy: str = "tanh_gaussian",
     ) -> None:
         super().__init__()
-        self.policy = TanhGaussian(obs_dim, act_dim, hidden)
+        if policy not in POLICIES:
+            raise ValueError(f"`policy` should be one of {tuple(POLICIES)}, got {policy!r}")
+        self.policy = POLICIES[policy](obs_dim, act_dim, hidden)
         self.lr, self.weight_decay = lr, weight_decay
         self.register_buffer(
             "obs_mean", torch.as_tensor(np.zeros(obs_dim) if obs_mean is None else obs_mean, dtype=torch.float32)

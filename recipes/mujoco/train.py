@@ -110,6 +110,8 @@ class Config:
         estimator: ``iswbc_xfit`` only: the ratio estimator with its options, as
             ``make_estimator`` reads them (``conditional@marginal_power=0.5``); empty for the
             callback's default.
+        policy: the policy's distribution: ``tanh_gaussian`` (the published code's: a Gaussian on
+            ``atanh(a)``) or ``bounded_gaussian`` (a Gaussian on ``a`` with mean ``tanh(m(s))``).
         extra: more keyword arguments for the weighting callback (not on the command line).
     """
 
@@ -139,6 +141,7 @@ class Config:
     random_return: float | None = None
     resample: bool = False
     estimator: str = ""
+    policy: str = "tanh_gaussian"
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -268,7 +271,7 @@ def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, lis
         raise ValueError(f"`method` should be one of {METHODS}, got {cfg.method!r}")
     obs_dim, act_dim = data.expert["obs"].shape[1], data.expert["action"].shape[1]
     module = PolicyModule(obs_dim, act_dim, data.obs_mean, data.obs_std, lr=cfg.lr, action_low=data.action_low,
-                          action_high=data.action_high)  # fmt: skip
+                          action_high=data.action_high, policy=cfg.policy)  # fmt: skip
     callbacks: list[L.Callback] = []
     weighted: ImportanceWeightedSampler | None = None
     if cfg.resample and cfg.method not in ("iswbc", "iswbc_xfit"):

@@ -27,7 +27,7 @@ from recipes.mujoco.data import (  # noqa: E402
     to_hdf5,
 )
 from recipes.mujoco.experts import LinearExpert  # noqa: E402
-from recipes.mujoco.policy import TanhGaussian  # noqa: E402
+from recipes.mujoco.policy import BoundedGaussian, PolicyModule, TanhGaussian  # noqa: E402
 from recipes.mujoco.train import Config, build  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -249,6 +249,31 @@ def test_log_prob_matches_torch_distributions():
     assert torch.equal(pi.act(obs), torch.tanh(mean))
 
 
+def test_bounded_gaussian_is_a_gaussian_on_the_action_and_fits_saturated_actions():
+    from torch.distributions import Normal
+
+    torch.manual_seed(0)
+    pi = BoundedGaussian(5, 3, hidden=(16, 16))
+    obs, act = torch.randn(64, 5), torch.rand(64, 3) * 2 - 1
+    mean, log_std = pi(obs)
+    torch.testing.assert_close(pi.log_prob(obs, act), Normal(torch.tanh(mean), log_std.exp()).log_prob(act).sum(-1))
+    assert torch.equal(pi.act(obs), torch.tanh(mean))
+    # An expert that saturates: the targets are ±1 exactly. The fit puts the mean at the bound and
+    # its gradients stay finite; the tanh-Gaussian's residuals there are atanh(1 − 1e-6) ≈ 7.3.
+    target = torch.sign(obs[:, :3])
+    opt = torch.optim.Adam(pi.parameters(), lr=1e-2)
+    for _ in range(300):
+        opt.zero_grad()
+        loss = -pi.log_prob(obs, target).mean()
+        loss.backward()
+        assert all(torch.isfinite(p.grad).all() for p in pi.parameters() if p.grad is not None)
+        opt.step()
+    assert float((pi.act(obs) - target).abs().mean()) < 0.05
+    with pytest.raises(ValueError, match="should be one of"):
+        PolicyModule(5, 3, policy="beta")
+    assert isinstance(PolicyModule(5, 3, policy="bounded_gaussian").policy, BoundedGaussian)
+
+
 def test_evaluate_reports_action_size_and_length():
     from recipes.mujoco.policy import evaluate
 
@@ -293,6 +318,12 @@ def test_default_estimator_takes_options_from_the_config(trajs):
     assert est.marginal_power == 0.5 and est.joint.steps == 3 and est.joint.hidden_sizes == (8,)
     _, _, (default,) = build(Config(method="iswbc_xfit"), d)
     assert default.estimator.name == "conditional"
+
+
+def test_policy_distribution_comes_from_the_config(trajs):
+    d = make_setting("noisy_expert", *trajs, subsample=2)
+    assert type(build(Config(method="nbcu"), d)[0].policy) is TanhGaussian  # the published code's
+    assert type(build(Config(method="nbcu", policy="bounded_gaussian"), d)[0].policy) is BoundedGaussian
 
 
 def test_resample_draws_batches_by_weight_and_only_for_iswbc(trajs):
