@@ -903,6 +903,10 @@ class MixtureActionRatio(RatioEstimator):
             160–205 s against 150–230 s with the plain heads).
         max_leak: the share of uniform actions ``outlier="auto"`` lets pass as clean beyond the
             plain heads'.
+        refit_floor: in the EM rounds every union sample is drawn for ``π_E`` with at least this
+            ``P(clean)``, and the gate's noise target is at most ``1 − refit_floor``, so clean
+            samples at states the trusted set does not cover (an episode's first steps) can be
+            learnt and come back; 0: plain EM.
 
     Example:
         >>> MixtureActionRatio(folds=3, steps=10).name
@@ -914,7 +918,7 @@ class MixtureActionRatio(RatioEstimator):
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 256,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
                  min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0, outlier: float | str = 0.0,
-                 max_leak: float = 0.01) -> None:  # fmt: skip
+                 max_leak: float = 0.01, refit_floor: float = 0.0) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
@@ -927,7 +931,9 @@ class MixtureActionRatio(RatioEstimator):
             raise ValueError(f"`outlier` is a share of action dimensions in [0, 1) or 'auto', got {outlier!r}")
         if not 0.0 < max_leak < 1.0:
             raise ValueError(f"`max_leak` should be in (0, 1), got {max_leak}")
-        self.max_leak = max_leak
+        if not 0.0 <= refit_floor < 1.0:
+            raise ValueError(f"`refit_floor` should be in [0, 1), got {refit_floor}")
+        self.max_leak, self.refit_floor = max_leak, refit_floor
         self.outlier_grid = (0.2, 0.1, 0.05, 0.02, 0.01)
         self.min_log_std, self.gate, self.dof, self.outlier = min_log_std, gate, dof, outlier
         self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
@@ -1061,7 +1067,7 @@ class MixtureActionRatio(RatioEstimator):
             if r == self.rounds:
                 break
             # EM: π_E refitted on the union drawn ∝ P(clean) (trusted samples: 1), the gate on P(noise).
-            clean = torch.where(is_e_d, torch.zeros_like(round_best[1]), round_best[1]).exp().clamp(0, 1).cpu()
+            clean = torch.where(is_e_d, torch.zeros_like(round_best[1]), round_best[1]).exp().clamp(self.refit_floor, 1).cpu()
             refit = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
                                   tag=base + 10 + r)  # fmt: skip
             refit.split = ens.split  # same folds: no sample's π_E ever saw it

@@ -472,3 +472,32 @@ def test_product_multiplies_its_parts_and_finds_noise_the_conditional_ratio_cann
         make_estimator("conditional*magic")
     with pytest.raises(ValueError, match="two or more"):
         ProductRatio(ConditionalRatio())
+
+
+def test_mixture_refit_floor_brings_back_clean_actions_at_states_the_trusted_set_misses() -> None:
+    # The trusted states are a narrow slice (std 0.4) of the union's (std 1.2), and the policy is
+    # nonlinear: round 0's heads extrapolate badly to the far states, call their clean actions
+    # noise, and plain EM never refits on them. With a floor the EM rounds see them and learn them,
+    # at a price: more of the uniform actions pass as clean (1-D actions are easy to match).
+    g = torch.Generator().manual_seed(0)
+
+    def act(x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(3 * x[:, :1]) * torch.cos(2 * x[:, 1:]) + 0.03 * torch.randn(len(x), 1, generator=g)
+
+    xe, xs = torch.randn(40, 2, generator=g) * 0.4, torch.randn(1200, 2, generator=g) * 1.2
+    bad = torch.rand(1200, generator=g) < 0.3
+    ys = torch.where(bad[:, None], torch.rand(1200, 1, generator=g) * 2 - 1, act(xs))
+    expert, supp, far = {"obs": xe, "action": act(xe)}, {"obs": xs, "action": ys}, xs.norm(dim=1) > 1.2
+    dropped_far, noise_kept = {}, {}
+    for floor in (0.0, 0.3):
+        est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=3, batch_size=64, hidden_sizes=(32, 32),
+                                 refit_floor=floor)  # fmt: skip
+        cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
+        assert cb.weights is not None
+        drop = cb.weights[40:] < 0.5 * cb.weights.max()
+        dropped_far[floor], noise_kept[floor] = float(drop[~bad & far].float().mean()), float((~drop[bad]).float().mean())
+    # Measured: far clean actions dropped 62% → 28%; uniform actions kept 15% → 47%.
+    assert dropped_far[0.3] < dropped_far[0.0] - 0.2
+    assert noise_kept[0.3] > noise_kept[0.0]
+    with pytest.raises(ValueError, match="`refit_floor` should be in"):
+        MixtureActionRatio(refit_floor=1.0)
