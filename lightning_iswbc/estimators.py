@@ -906,7 +906,11 @@ class MixtureActionRatio(RatioEstimator):
         refit_floor: in the EM rounds every union sample is drawn for ``π_E`` with at least this
             ``P(clean)``, and the gate's noise target is at most ``1 − refit_floor``, so clean
             samples at states the trusted set does not cover (an episode's first steps) can be
-            learnt and come back; 0: plain EM.
+            learnt and come back; 0: plain EM. Measured on Walker2d expert & random (seed 0): the
+            plain mixture drops 100% of every episode's first 5 steps, a floor of 0.3 7.5%; in
+            every round it also lets the random policy's transitions in (their weight 0.12–0.31
+            of a clean one's), in the first round only (``floor_rounds=1``) much less (0.04–0.12).
+        floor_rounds: the floor applies to the first this many EM rounds only (0: to all).
 
     Example:
         >>> MixtureActionRatio(folds=3, steps=10).name
@@ -918,7 +922,7 @@ class MixtureActionRatio(RatioEstimator):
     def __init__(self, folds: int = 5, steps: int = 500, refine_steps: int = 1000, rounds: int = 3, batch_size: int = 256,
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
                  min_log_std: float = -5.0, gate: bool = True, dof: float = 0.0, outlier: float | str = 0.0,
-                 max_leak: float = 0.01, refit_floor: float = 0.0) -> None:  # fmt: skip
+                 max_leak: float = 0.01, refit_floor: float = 0.0, floor_rounds: int = 0) -> None:  # fmt: skip
         super().__init__()
         _check_common(folds, steps, batch_size)
         if rounds < 0 or refine_steps < 1:
@@ -933,7 +937,9 @@ class MixtureActionRatio(RatioEstimator):
             raise ValueError(f"`max_leak` should be in (0, 1), got {max_leak}")
         if not 0.0 <= refit_floor < 1.0:
             raise ValueError(f"`refit_floor` should be in [0, 1), got {refit_floor}")
-        self.max_leak, self.refit_floor = max_leak, refit_floor
+        if floor_rounds < 0:
+            raise ValueError(f"`floor_rounds` should be >= 0 (0: every round), got {floor_rounds}")
+        self.max_leak, self.refit_floor, self.floor_rounds = max_leak, refit_floor, floor_rounds
         self.outlier_grid = (0.2, 0.1, 0.05, 0.02, 0.01)
         self.min_log_std, self.gate, self.dof, self.outlier = min_log_std, gate, dof, outlier
         self.temperatures = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
@@ -1067,7 +1073,8 @@ class MixtureActionRatio(RatioEstimator):
             if r == self.rounds:
                 break
             # EM: π_E refitted on the union drawn ∝ P(clean) (trusted samples: 1), the gate on P(noise).
-            clean = torch.where(is_e_d, torch.zeros_like(round_best[1]), round_best[1]).exp().clamp(self.refit_floor, 1).cpu()
+            floor = self.refit_floor if self.floor_rounds == 0 or r < self.floor_rounds else 0.0
+            clean = torch.where(is_e_d, torch.zeros_like(round_best[1]), round_best[1]).exp().clamp(floor, 1).cpu()
             refit = _FoldEnsemble(ctx, folds, 1, x0.shape[-1], self.hidden_sizes, width, self.lr, self.weight_decay,
                                   tag=base + 10 + r)  # fmt: skip
             refit.split = ens.split  # same folds: no sample's π_E ever saw it

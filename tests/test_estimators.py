@@ -501,3 +501,5 @@ def test_mixture_refit_floor_brings_back_clean_actions_at_states_the_trusted_set
     assert noise_kept[0.3] > noise_kept[0.0]
     with pytest.raises(ValueError, match="`refit_floor` should be in"):
         MixtureActionRatio(refit_floor=1.0)
+    with pytest.raises(ValueError, match="`floor_rounds` should be >= 0"):
+        MixtureActionRatio(floor_rounds=-1)
