@@ -1112,7 +1112,9 @@ class ProductRatio(RatioEstimator):
     clean transitions, and the action-noise mixture's clean posterior, which finds random actions
     at states of their own where the conditional ratio cannot (it divides the state ratio out),
     removes the noise. Each part is fitted as it would be alone; the first part's diagnostics keep
-    their names, the others' are written ``disc/<part>/...``.
+    their names, the others' are written ``disc/<part>/...``. Measured on MuJoCo expert & random
+    (3 seeds) it kept both parts' losses, not their wins (Walker2d 1968 against the conditional
+    ratio's 2714; HalfCheetah 3466 against the mixture's 4166): a way to compose, not a default.
 
     Example:
         >>> make_estimator("conditional*mixture@outlier=0.2").name

@@ -83,7 +83,7 @@ POLICIES = {"tanh_gaussian": TanhGaussian, "bounded_gaussian": BoundedGaussian}
 
 
 class PolicyModule(L.LightningModule):
-    """Weighted maximum likelihood of a :class:`TanhGaussian` policy.
+    """Weighted maximum likelihood of a :class:`TanhGaussian` (default) or :class:`BoundedGaussian` policy.
 
     Training batches hold states already normalised with the supplementary statistics;
     ``obs_mean``/``obs_std`` are kept as buffers so the module acts on raw states.
@@ -98,6 +98,7 @@ class PolicyModule(L.LightningModule):
         hidden: hidden layer widths.
         action_low / action_high: the environment's action box when it is not [-1, 1] (the
             training actions are then rescaled to [-1, 1]; :meth:`act` maps back).
+        policy: ``"tanh_gaussian"`` (the published code's) or ``"bounded_gaussian"``.
     """
 
     def __init__(
