@@ -73,8 +73,9 @@ def load(spec: str, seed: int) -> tuple[dict, dict, torch.Tensor, bool]:
     raise ValueError(f"--data entries look like digits:symmetric:0.4 or mujoco:Hopper-v5:noisy_expert, got {spec!r}")
 
 
-def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimator: str, seed: int,
-            paper_steps: int) -> dict[str, float]:  # fmt: skip
+def fit(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimator: str, seed: int,
+        paper_steps: int) -> tuple[DiscriminatorCallback, float]:  # fmt: skip
+    """The callback with its weights fitted as before training, and the seconds the fit took."""
     union = make_union(expert, supp, is_corrupted=bad)
     emb = "onehot" if discrete else "identity"
     if estimator == "paper":
@@ -87,21 +88,30 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
                         enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
     t0 = time.perf_counter()
     trainer.fit(NullLearner(), DataLoader(union, batch_size=32, collate_fn=batch_collate))
-    seconds = time.perf_counter() - t0
+    return cb, time.perf_counter() - t0
+
+
+def dropped(weights: torch.Tensor) -> torch.Tensor:
+    """Which samples an estimator all but drops: weight under half the largest."""
+    return weights < 0.5 * weights.max()
+
+
+def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimator: str, seed: int,
+            paper_steps: int) -> dict[str, float]:  # fmt: skip
+    cb, seconds = fit(expert, supp, bad, discrete, estimator, seed, paper_steps)
     m = cb.weight_metrics()
     diag = getattr(cb.estimator, "diagnostics", {}) if estimator != "paper" else {}
     gauge = next((v for k, v in diag.items() if k.endswith("memorisation")), float("nan"))
     held = next((v for k, v in diag.items() if "heldout" in k), float("nan"))
-    w, corrupted = cb.weights, union.is_corrupted
+    w, corrupted = cb.weights, cb.union.is_corrupted
     assert w is not None and corrupted is not None
-    clean = ~union.is_expert & ~corrupted
-    # share of the clean supplementary samples an estimator all but drops: weight under half the largest
-    dropped = float((w[clean] < 0.5 * w.max()).float().mean()) if bool(clean.any()) else float("nan")
+    clean = ~cb.union.is_expert & ~corrupted
+    share = float(dropped(w)[clean].float().mean()) if bool(clean.any()) else float("nan")
     return {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"],
             "mean_w_clean": m.get("weights/mean_clean", float("nan")),
             "mean_w_corrupted": m.get("weights/mean_corrupted", float("nan")),
             "auc_clean_vs_corrupted": m.get("weights/auc_clean_vs_corrupted", float("nan")),
-            "dropped_clean": dropped, "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
+            "dropped_clean": share, "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -128,8 +138,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     a = p.parse_args(argv)
     estimators = a.estimators.split(",")
     for e in estimators:
-        if any(part.split("@")[0] not in ESTIMATORS for part in e.split("*")):
-            p.error(f"unknown estimator {e!r}; choose from {', '.join(ESTIMATORS)}")
+        if e == "paper":
+            continue
+        try:
+            make_estimator(e)  # the names and options it reads, as the callback will
+        except (TypeError, ValueError) as err:
+            p.error(f"unknown estimator {e!r} ({err}); choose from {', '.join(ESTIMATORS)}")
     torch.set_num_threads(1)
     rows = []
     for spec in a.data.split(","):
