@@ -39,6 +39,11 @@ def mlp(sizes: Sequence[int]) -> nn.Sequential:
     return nn.Sequential(*layers[:-1])
 
 
+def normal_log_prob(x: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
+    """Per-dimension log-density of ``N(mean, exp(log_std)^2)`` at ``x``."""
+    return -0.5 * ((x - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+
+
 class TanhGaussian(nn.Module):
     """``a = tanh(u)``, ``u ~ N(mean(s), diag(std(s)^2))``; one trunk, two linear heads."""
 
@@ -57,7 +62,7 @@ class TanhGaussian(nn.Module):
         mean, log_std = self(obs)
         a = action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS)
         u = torch.atanh(a)
-        gauss = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        gauss = normal_log_prob(u, mean, log_std)
         log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
         return (gauss - log_det).sum(-1)
 
@@ -75,8 +80,7 @@ class BoundedGaussian(TanhGaussian):
 
     def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
         mean, log_std = self(obs)
-        z = (action - torch.tanh(mean)) / log_std.exp()
-        return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return normal_log_prob(action, torch.tanh(mean), log_std).sum(-1)
 
 
 POLICIES = {"tanh_gaussian": TanhGaussian, "bounded_gaussian": BoundedGaussian}
