@@ -110,6 +110,12 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         },
         out / f"rank{trainer.global_rank}.pt",
     )
+    # Lightning leaves the process group alive after fit; without this, gloo's worker threads can
+    # outlive the interpreter and abort the process at exit ("terminate called without an active
+    # exception", SIGABRT; seen once in CI, on 2026-12-17).
+    if torch.distributed.is_initialized():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
 
 
 if __name__ == "__main__":
