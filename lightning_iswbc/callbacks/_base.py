@@ -99,6 +99,12 @@ ApplyMode = Literal["loss", "sampler"]
 class WeightingCallback(Callback):
     """Base class: expert source, union, batch weights, sampler updates, metrics, DDP.
 
+    A weighting rule is a thin subclass: it builds its networks in ``setup`` (the estimators it
+    composes, e.g. :class:`~lightning_iswbc.InSampleDiscriminator`) and then calls
+    :meth:`_apply_pending_state`, implements :meth:`batch_weights` (and, if it keeps a weight per
+    union sample, :meth:`weights_epoch_end`), and ``state_dict`` / ``_load`` around
+    :meth:`_base_state` / :meth:`_load_base_state`.
+
     Args:
         expert: trusted samples (a dict of tensors or a map-style dataset of dicts).
         union: the union dataset the learner trains on (from :func:`make_union`).
@@ -153,9 +159,10 @@ class WeightingCallback(Callback):
         self._device = torch.device("cpu")
         self._world_size = 1
         self._rank = 0
-        # The subclass's weighting network is built once the module is known; a checkpoint
-        # restored before then waits in _pending_state.
-        self._optimizer: torch.optim.Optimizer | None = None
+        # The subclass's weighting networks are built once the module is known (then
+        # _apply_pending_state sets _built);
+        # a checkpoint restored before then waits in _pending_state.
+        self._built = False
         self._pending_state: dict[str, Any] | None = None
         # Checked once per fit: the loader draws from `sampler`; training_step reads the weight.
         self._sampler_checked = False
@@ -170,13 +177,14 @@ class WeightingCallback(Callback):
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if self._optimizer is None:  # the networks do not exist yet: apply once they do
+        if not self._built:  # the networks do not exist yet: apply once they do
             self._pending_state = state_dict
         else:
             self._load(state_dict)
 
     def _apply_pending_state(self) -> None:
-        """Call once the networks and their optimiser exist."""
+        """Call once the networks and their optimisers exist."""
+        self._built = True
         if self._pending_state is not None:
             self._load(self._pending_state)
             self._pending_state = None
@@ -212,7 +220,7 @@ class WeightingCallback(Callback):
     @override
     def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
         index = self._check_batch(batch)
-        w = self._batch_weights(trainer, pl_module, batch, index)
+        w = self.batch_weights(trainer, pl_module, batch, index)
         if self.apply == "sampler":
             # Resampling already applied the weights; a loss weight too would square them.
             w = torch.ones_like(w)
@@ -255,16 +263,21 @@ class WeightingCallback(Callback):
 
     @override
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._on_epoch_end(trainer, pl_module)
+        self.weights_epoch_end(trainer, pl_module)
         if self._weights is not None:
             pl_module.log_dict(self.weight_metrics(), on_step=False, on_epoch=True, batch_size=1)
 
-    # ----------------------------------------------------------------- subclass hooks
-    def _batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+    # ----------------------------------------------------------------- the rule's hooks
+    def batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+        """The weights of this training batch (one per sample), before ``training_step``; ``index`` is
+        the batch's union positions. A rule may extend the batch in place (DWBC appends expert samples)
+        and then returns one weight per sample of the extended batch. Under ``sampler=`` the batch gets
+        weight 1 instead (the draws applied them). Every weighting rule implements this."""
         raise NotImplementedError
 
-    def _on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        """Refresh weights between epochs if the rule needs it (default: nothing)."""
+    def weights_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """At each training epoch's end, before the ``weights/...`` metrics are logged: refresh the
+        union weights (:meth:`_set_union_weights`) if the rule keeps any (default: nothing)."""
 
     # ----------------------------------------------------------------- shared pieces
     def _check_batch(self, batch: Any) -> Tensor:
@@ -292,6 +305,15 @@ class WeightingCallback(Callback):
             return x
         with torch.no_grad():
             return pl_module.features(x).detach()  # type: ignore[operator]
+
+    def _encoded_dim(self, pl_module: pl.LightningModule) -> int:
+        """Features per sample that the weighting networks see: ``x`` flattened, or
+        ``pl_module.features(x)`` under ``shared_backbone``."""
+        x = torch.as_tensor(self.expert[0][self.input_key]).unsqueeze(0)
+        if self.shared_backbone:
+            with torch.no_grad():
+                x = pl_module.features(x.to(pl_module.device))  # type: ignore[operator]
+        return int(x.reshape(1, -1).shape[1])
 
     @staticmethod
     def _log_due(trainer: pl.Trainer) -> bool:

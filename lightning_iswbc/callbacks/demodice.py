@@ -11,25 +11,28 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 from typing_extensions import override
 
-from lightning_iswbc.callbacks.discriminator import DiscriminatorCallback
+from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch
-from lightning_iswbc.discriminator import TargetEmbedding
+from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, TargetEmbedding
 from lightning_iswbc.functional.demodice import (
     demodice_advantage,
     demodice_nu_loss,
     demodice_reward,
     demodice_weights,
 )
+from lightning_iswbc.module import HasFeatures, require_method
 from lightning_iswbc.sampler import ImportanceWeightedSampler
 
 __all__ = ["DemoDICECallback"]
 
 
-class DemoDICECallback(DiscriminatorCallback):
+class DemoDICECallback(WeightingCallback):
     """DemoDICE's weights for a learner that reduces its loss with ``weighted_mean``.
 
-    The cost network is ISW-BC's discriminator, trained the same way (expert 1 vs union 0,
-    interpolate gradient penalty, coefficient 0.1 as published) in the joint schedule. Its
+    The cost network is ISW-BC's discriminator, an :class:`~lightning_iswbc.InSampleDiscriminator`
+    (:attr:`cost`) trained the same way (expert 1 vs union 0, interpolate gradient penalty,
+    coefficient 0.1 as published), one step per training step on a fresh expert batch and the
+    union batch, as ISW-BC's joint schedule. Its
     logit is DemoDICE's reward. A second network ``ν(s)`` is trained every step on the
     union batch (see :mod:`lightning_iswbc.functional.demodice`), and the batch's samples
     are weighted by ``exp((adv - max adv) / (1 + α))`` over its mean, with ``ν`` and the cost
@@ -95,13 +98,10 @@ class DemoDICECallback(DiscriminatorCallback):
         seed: int = 0,
         name: str = "",
     ) -> None:
-        super().__init__(
-            expert, union, input_key=input_key, target_key=target_key, target_embedding=target_embedding,
-            num_classes=num_classes, embedding_dim=embedding_dim, hidden_sizes=hidden_sizes,
-            shared_backbone=shared_backbone, schedule="joint", estimator="paper", batch_size=batch_size,
-            gradient_penalty="interpolates", gp_coef=gp_coef, optimizer_kwargs=optimizer_kwargs, sampler=sampler,
-            inference_batch_size=inference_batch_size, seed=seed, name=name,
-        )
+        super().__init__(expert, union, input_key=input_key, target_key=target_key, batch_size=batch_size,
+                         sampler=sampler, seed=seed, name=name)  # fmt: skip
+        if gp_coef < 0:
+            raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
         if alpha <= -1:
             raise ValueError(f"`alpha` should be > -1, got {alpha}")
         if not 0 <= gamma < 1:
@@ -121,6 +121,10 @@ class DemoDICECallback(DiscriminatorCallback):
                     "add next states, terminal flags and initial-state flags to the data, or set "
                     "`next_input_key` / `done_key` / `init_key` / `initial_states`"
                 )
+        self.target_embedding, self.num_classes, self.embedding_dim = target_embedding, num_classes, embedding_dim
+        self.hidden_sizes, self.shared_backbone, self.gp_coef = tuple(hidden_sizes), shared_backbone, gp_coef
+        self.optimizer_kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
+        self.inference_batch_size = inference_batch_size
         self.next_input_key, self.done_key, self.init_key = next_input_key, done_key, init_key
         self.alpha, self.gamma, self.nu_gp_coef = alpha, gamma, nu_gp_coef
         self.nu_hidden_sizes = tuple(nu_hidden_sizes)
@@ -130,43 +134,73 @@ class DemoDICECallback(DiscriminatorCallback):
             if len(initial_states) == 0:
                 raise ValueError("`initial_states` is empty: DemoDICE needs at least one initial state")
             self._initial_states = (TensorDictDataset({input_key: initial_states}), torch.arange(len(initial_states)))
+        #: The cost network (ISW-BC's in-sample discriminator), built at setup.
+        self.cost: InSampleDiscriminator | None = None
         self.nu: nn.Module | None = None
         self._nu_optimizer: torch.optim.Optimizer | None = None
+
+    @property
+    def discriminator(self) -> Discriminator | None:
+        """The cost network's :class:`Discriminator` (``None`` before setup)."""
+        return None if self.cost is None else self.cost.network
 
     # ----------------------------------------------------------------- Lightning hooks
     @override
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
-        # ν must exist before the base class applies a pending checkpoint.
-        self._device = trainer.strategy.root_device
+        super().setup(trainer, pl_module, stage)
+        if self.shared_backbone:
+            require_method(pl_module, HasFeatures, "shared_backbone=True")
         if self._initial_states is None:
             self._initial_states = self._collect_initial_states()
+        if self.cost is None:
+            emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim)
+            self.cost = InSampleDiscriminator.build(
+                self._encoded_dim(pl_module), emb, hidden_sizes=self.hidden_sizes, seed=self.seed,
+                optimizer_kwargs=self.optimizer_kwargs, gradient_penalty="interpolates", gp_coef=self.gp_coef,
+                generator=lambda step: self._step_generator(2, step), all_reduce_grads=self._all_reduce_grads,
+            )  # fmt: skip
+        self.cost.to(self._device)
         if self.nu is None:
             self.nu = self._build_nu(pl_module)
         self.nu.to(self._device)
         if self._nu_optimizer is None:
             self._nu_optimizer = torch.optim.Adam(self.nu.parameters(), **self.nu_optimizer_kwargs)
-        super().setup(trainer, pl_module, stage)
+        self._apply_pending_state()
+
+    @override
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._weights is None and self.sampler is not None:
+            # Resampling: the first epoch needs weights to draw by. The cost network has not been
+            # fitted yet, so its ranking says nothing.
+            self._refresh_union_weights(pl_module, check_ranking=False)
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        assert self.nu is not None and self._nu_optimizer is not None
-        return {**super().state_dict(), "nu": self.nu.state_dict(), "nu_optimizer": self._nu_optimizer.state_dict()}
+        assert self.cost is not None and self.nu is not None and self._nu_optimizer is not None
+        return {**self._base_state(), **self.cost.state_dict(), "nu": self.nu.state_dict(),
+                "nu_optimizer": self._nu_optimizer.state_dict()}  # fmt: skip
 
     def _load(self, state: dict[str, Any]) -> None:
-        super()._load(state)
-        assert self.nu is not None and self._nu_optimizer is not None
+        assert self.cost is not None and self.nu is not None and self._nu_optimizer is not None
+        if "discriminator" not in state or "nu" not in state:
+            raise ValueError("this checkpoint was not written by DemoDICECallback (it has no cost network or no ν); "
+                             "resume it with the callback that wrote it")  # fmt: skip
+        self.cost.load_state_dict(state)
         self.nu.load_state_dict(state["nu"])
         self._nu_optimizer.load_state_dict(state["nu_optimizer"])
+        self._load_base_state(state)
 
     # ----------------------------------------------------------------- the rule
-    def _batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
-        nu, opt = self.nu, self._nu_optimizer
-        assert nu is not None and opt is not None and self._initial_states is not None
+    def batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+        nu, opt, cost = self.nu, self._nu_optimizer, self.cost
+        assert nu is not None and opt is not None and cost is not None and self._initial_states is not None
         self._check_transition_keys(batch)
         n = len(index)
-        expert = self._draw(self.expert, n, self._step_generator(0, self._num_disc_steps))
-        g = self._step_generator(3, self._num_disc_steps)
-        reward = demodice_reward(self._step(pl_module, expert, batch))  # cost step; pre-update logits
+        expert = self._draw(self.expert, n, self._step_generator(0, cost.num_steps))
+        g = self._step_generator(3, cost.num_steps)
+        # The cost step; the union batch's pre-update logits are the reward.
+        reward = demodice_reward(cost.step(self._encode(pl_module, expert[self.input_key]), expert[self.target_key],
+                                           self._encode(pl_module, batch[self.input_key]), batch[self.target_key]))
         s, s_next = self._encode(pl_module, batch[self.input_key]), self._encode(pl_module, batch[self.next_input_key])
         s0 = self._encode(pl_module, self._draw_initial_states(n, g))
         with torch.enable_grad():
@@ -186,14 +220,20 @@ class DemoDICECallback(DiscriminatorCallback):
         self._all_reduce_grads(nu.parameters())
         opt.step()
         if self._log_due(trainer):
-            pl_module.log_dict({**self._last_metrics, "dice/nu_loss": loss.detach(), "dice/adv_mean": adv.detach().mean()},
+            pl_module.log_dict({**cost.last_metrics, "dice/nu_loss": loss.detach(), "dice/adv_mean": adv.detach().mean()},
                                on_step=True, on_epoch=False, batch_size=n)
         return demodice_weights(adv, self.alpha)
 
-    @override
+    def weights_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._refresh_union_weights(pl_module)
+
     def _refresh_union_weights(self, pl_module: pl.LightningModule, check_ranking: bool = True) -> None:
+        """Every union sample's DemoDICE weight under the current cost network and ν."""
+        cost = self.cost
+        assert cost is not None
+
         def adv_of(b: dict[str, Any]) -> Tensor:
-            r = demodice_reward(self._logits(pl_module, b))
+            r = demodice_reward(cost.logits(self._encode(pl_module, b[self.input_key]), b[self.target_key]))
             s, s_next = self._encode(pl_module, b[self.input_key]), self._encode(pl_module, b[self.next_input_key])
             values = self._nu(torch.cat([s, s_next]))
             return demodice_advantage(r, values[: len(s)], values[len(s) :], self._done(b), self.gamma)
@@ -253,11 +293,7 @@ class DemoDICECallback(DiscriminatorCallback):
         return self._to_device(fetch_batch(source, pick))[self.input_key]
 
     def _build_nu(self, pl_module: pl.LightningModule) -> nn.Module:
-        x = torch.as_tensor(self.expert[0][self.input_key]).unsqueeze(0)
-        if self.shared_backbone:
-            with torch.no_grad():
-                x = pl_module.features(x.to(pl_module.device))  # type: ignore[operator]
-        dims = [x.reshape(1, -1).shape[1], *self.nu_hidden_sizes]
+        dims = [self._encoded_dim(pl_module), *self.nu_hidden_sizes]
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:]):
             layers += [nn.Linear(a, b), nn.ReLU()]

@@ -14,14 +14,8 @@ from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
-from lightning_iswbc.discriminator import Discriminator, TargetEmbedding
+from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, Penalty, TargetEmbedding
 from lightning_iswbc.estimators import FitContext, RatioEstimator, make_estimator
-from lightning_iswbc.functional.losses import (
-    discriminator_accuracy,
-    discriminator_loss,
-    gradient_penalty_interpolates,
-    gradient_penalty_points,
-)
 from lightning_iswbc.functional.weights import _check_clip, importance_weights
 from lightning_iswbc.module import HasFeatures, require_method
 from lightning_iswbc.sampler import ImportanceWeightedSampler
@@ -29,7 +23,6 @@ from lightning_iswbc.sampler import ImportanceWeightedSampler
 __all__ = ["DiscriminatorCallback"]
 
 Schedule = Literal["pretrain", "joint", "refresh"]
-Penalty = Literal["interpolates", "points"]
 
 
 class DiscriminatorCallback(WeightingCallback):
@@ -206,14 +199,22 @@ class DiscriminatorCallback(WeightingCallback):
         self.optimizer_class = optimizer_class
         self.optimizer_kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.inference_batch_size = inference_batch_size
-        self.discriminator = discriminator
+        self._given_network = discriminator
+        #: The paper's estimator (network, optimiser, steps, state), built at setup; ``None`` with a
+        #: cross-fitted estimator.
+        self.in_sample: InSampleDiscriminator | None = None
         self.disc_update_every = disc_update_every
-        self._num_disc_steps = 0
         self._num_batches = 0  # union batches seen by the joint schedule
         self._zero_count = self._seen_count = self._zero_batches = 0
         self._pretrained = False
         self._num_fits = 0
         self._last_metrics: dict[str, Tensor] = {}
+
+    @property
+    def discriminator(self) -> Discriminator | None:
+        """The paper's discriminator network (``None`` with a cross-fitted estimator, or before setup
+        unless one was given)."""
+        return self.in_sample.network if self.in_sample is not None else self._given_network
 
     # ----------------------------------------------------------------- Lightning hooks
     @override
@@ -221,14 +222,20 @@ class DiscriminatorCallback(WeightingCallback):
         super().setup(trainer, pl_module, stage)
         if self.shared_backbone:
             require_method(pl_module, HasFeatures, "shared_backbone=True")
-        if isinstance(self.estimator, RatioEstimator):
-            self._apply_pending_state()
-            return
-        if self.discriminator is None:
-            self.discriminator = self._build_discriminator(pl_module)
-        self.discriminator.to(self._device)
-        if self._optimizer is None:
-            self._optimizer = self.optimizer_class(self.discriminator.parameters(), **self.optimizer_kwargs)
+        if self.estimator == "paper":
+            if self.in_sample is None:
+                kwargs: dict[str, Any] = dict(
+                    optimizer_class=self.optimizer_class, optimizer_kwargs=self.optimizer_kwargs,
+                    gradient_penalty=self.gradient_penalty, gp_coef=self.gp_coef, gp_every=self.gp_every,
+                    generator=lambda step: self._step_generator(2, step), all_reduce_grads=self._all_reduce_grads,
+                )  # fmt: skip
+                if self._given_network is not None:
+                    self.in_sample = InSampleDiscriminator(self._given_network.to(self._device), **kwargs)
+                else:
+                    emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim)
+                    self.in_sample = InSampleDiscriminator.build(self._encoded_dim(pl_module), emb,
+                                                                 hidden_sizes=self.hidden_sizes, seed=self.seed, **kwargs)
+            self.in_sample.to(self._device)
         self._apply_pending_state()
 
     @override
@@ -265,18 +272,12 @@ class DiscriminatorCallback(WeightingCallback):
         if isinstance(self.estimator, RatioEstimator):
             return {**self._base_state(), "estimator": self.estimator.state_dict(), "pretrained": self._pretrained,
                     "num_fits": self._num_fits}  # fmt: skip
-        assert self.discriminator is not None and self._optimizer is not None
-        return {
-            **self._base_state(),
-            "discriminator": self.discriminator.state_dict(),
-            "optimizer": self._optimizer.state_dict(),
-            "num_disc_steps": self._num_disc_steps,
-            "num_batches": self._num_batches,
-            "pretrained": self._pretrained,
-        }
+        assert self.in_sample is not None
+        return {**self._base_state(), **self.in_sample.state_dict(), "num_batches": self._num_batches,
+                "pretrained": self._pretrained}  # fmt: skip
 
     # ----------------------------------------------------------------- the rule
-    def _batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+    def batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
         if self.schedule != "joint":
             assert self._weights is not None
             return self._weights[index.to(self._device)]
@@ -296,19 +297,20 @@ class DiscriminatorCallback(WeightingCallback):
         """The union batch's logits under the pre-update discriminator; a discriminator step
         on a fresh expert batch and this batch every ``disc_update_every`` batches (one
         forward pass serves both)."""
+        assert self.in_sample is not None
         n = len(batch[self.target_key])
         if self._num_batches % self.disc_update_every == 0:
-            expert = self._draw(self.expert, n, self._step_generator(0, self._num_disc_steps))
+            expert = self._draw(self.expert, n, self._step_generator(0, self.in_sample.num_steps))
             logits = self._step(pl_module, expert, batch)
             if self._log_due(trainer):
-                pl_module.log_dict(self._last_metrics, on_step=True, on_epoch=False, batch_size=n)
+                pl_module.log_dict(self.in_sample.last_metrics, on_step=True, on_epoch=False, batch_size=n)
         else:
             with torch.no_grad():
                 logits = self._logits(pl_module, batch)
         self._num_batches += 1
         return logits
 
-    def _on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+    def weights_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if self.schedule == "joint":
             if self._seen_count:
                 pl_module.log("weights/batch_frac_zero", self._zero_count / self._seen_count, on_step=False,
@@ -340,44 +342,21 @@ class DiscriminatorCallback(WeightingCallback):
 
     # ----------------------------------------------------------------- discriminator
     def _logits(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> Tensor:
-        assert self.discriminator is not None
-        x = self._encode(pl_module, batch[self.input_key])
-        return self.discriminator(x, batch[self.target_key])
+        assert self.in_sample is not None
+        return self.in_sample.logits(self._encode(pl_module, batch[self.input_key]), batch[self.target_key])
 
     def _fit(self, pl_module: pl.LightningModule, steps: int) -> None:
+        assert self.in_sample is not None
         for _ in range(steps):
-            g = self._step_generator(1, self._num_disc_steps)
+            g = self._step_generator(1, self.in_sample.num_steps)
             self._step(pl_module, self._draw(self.expert, self.batch_size, g), self._draw(self.union, self.batch_size, g))
+        self._last_metrics = self.in_sample.last_metrics
 
     def _step(self, pl_module: pl.LightningModule, expert: dict[str, Any], union: dict[str, Any]) -> Tensor:
         """One discriminator step; returns the union batch's pre-update logits (detached)."""
-        disc, opt = self.discriminator, self._optimizer
-        assert disc is not None and opt is not None
-        g = self._step_generator(2, self._num_disc_steps)
-        with torch.enable_grad():
-            ze = disc.head_input(self._encode(pl_module, expert[self.input_key]), expert[self.target_key])
-            zu = disc.head_input(self._encode(pl_module, union[self.input_key]), union[self.target_key])
-            le, lu = disc.head(ze), disc.head(zu)
-            loss = discriminator_loss(le, lu)
-            total = loss
-            coef = self.gp_coef * self.gp_every if self._num_disc_steps % self.gp_every == 0 else 0.0
-            if self.gradient_penalty == "interpolates" and coef > 0:
-                total = total + coef * gradient_penalty_interpolates(disc.head, ze, zu, generator=g)
-            elif self.gradient_penalty == "points" and coef > 0:
-                total = total + coef * gradient_penalty_points(disc.head, torch.cat([ze, zu]))
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-        if not torch.isfinite(total):
-            raise FloatingPointError(
-                f"the discriminator loss became {total.item()}: check the inputs for NaN/inf, or lower "
-                "the discriminator's learning rate"
-            )
-        self._all_reduce_grads(disc.parameters())
-        opt.step()
-        self._num_disc_steps += 1
-        acc_e, acc_u = discriminator_accuracy(le.detach(), lu.detach())
-        self._last_metrics = {"disc/loss": loss.detach(), "disc/acc_expert": acc_e, "disc/acc_union": acc_u}
-        return lu.detach()
+        assert self.in_sample is not None
+        return self.in_sample.step(self._encode(pl_module, expert[self.input_key]), expert[self.target_key],
+                                   self._encode(pl_module, union[self.input_key]), union[self.target_key])  # fmt: skip
 
     # ----------------------------------------------------------------- cross-fitted estimators
     def _resolve_estimator(self, estimator: str | RatioEstimator, schedule: Schedule | None, target_embedding: Any,
@@ -459,20 +438,6 @@ class DiscriminatorCallback(WeightingCallback):
         # size check in _resolve_estimator.
         self._set_union_weights(self._postprocess(log_ratio))
 
-    def _build_discriminator(self, pl_module: pl.LightningModule) -> Discriminator:
-        sample = self.expert[0]
-        x = torch.as_tensor(sample[self.input_key]).unsqueeze(0)
-        if self.shared_backbone:
-            with torch.no_grad():
-                input_dim = pl_module.features(x.to(pl_module.device)).reshape(1, -1).shape[1]  # type: ignore[operator]
-        else:
-            input_dim = x.reshape(1, -1).shape[1]
-        emb = self._make_target_embedding(self.target_embedding, self.num_classes, self.embedding_dim)
-        # Seeded so that every DDP rank (and every rerun) starts from the same network.
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(self.seed)
-            return Discriminator(input_dim, emb, hidden_sizes=self.hidden_sizes)
-
     def _load(self, state: dict[str, Any]) -> None:
         if isinstance(self.estimator, RatioEstimator):
             if "estimator" not in state:
@@ -487,10 +452,8 @@ class DiscriminatorCallback(WeightingCallback):
         if "discriminator" not in state:
             raise ValueError("this checkpoint was written by a cross-fitted estimator; resume it with the same "
                              "`estimator=` it was trained with")  # fmt: skip
-        assert self.discriminator is not None and self._optimizer is not None
-        self.discriminator.load_state_dict(state["discriminator"])
-        self._optimizer.load_state_dict(state["optimizer"])
-        self._num_disc_steps = int(state["num_disc_steps"])
+        assert self.in_sample is not None
+        self.in_sample.load_state_dict(state)
         self._num_batches = int(state.get("num_batches", 0))
         self._pretrained = bool(state["pretrained"])
         self._load_base_state(state)

@@ -103,6 +103,7 @@ class DWBCCallback(WeightingCallback):
         self.shared_backbone = shared_backbone
         self.optimizer_kwargs = {"lr": 1e-4, "weight_decay": 0.005} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.discriminator: DWBCDiscriminator | None = None
+        self._optimizer: torch.optim.Optimizer | None = None
         self._num_steps = 0
 
     @override
@@ -128,9 +129,10 @@ class DWBCCallback(WeightingCallback):
             self._optimizer = torch.optim.Adam(self.discriminator.parameters(), **self.optimizer_kwargs)
         self._apply_pending_state()
 
+    # ----------------------------------------------------------------- the rule
     @override
-    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
-        self._check_batch(batch)
+    def batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+        """DWBC's weights of the batch, after appending a fresh expert batch to it (in place)."""
         disc = self.discriminator
         assert disc is not None
         other = ~batch["is_expert"].bool().reshape(-1)
@@ -151,8 +153,8 @@ class DWBCCallback(WeightingCallback):
                 batch[key] = torch.cat([batch[key], expert[key].to(batch[key].dtype)])
         batch["index"] = torch.cat([batch["index"], torch.full((n_u,), -1, device=batch["index"].device)])
         batch["is_expert"] = torch.cat([batch["is_expert"], torch.ones(n_u, dtype=torch.bool, device=batch["index"].device)])
-        self._put_weight(batch, torch.cat([w_u, w_e * (total / n_u)]))
         self._num_steps += 1
+        return torch.cat([w_u, w_e * (total / n_u)])
 
     def _update(self, d_e: Tensor, d_o: Tensor) -> None:
         assert self._optimizer is not None and self.discriminator is not None
@@ -163,10 +165,6 @@ class DWBCCallback(WeightingCallback):
         self._all_reduce_grads(self.discriminator.parameters())
         self._optimizer.step()
 
-    @override
-    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        """DWBC's weights depend on the policy's log-likelihood, so none is kept per union sample."""
-
     def _log_prob_dim(self, pl_module: pl.LightningModule) -> int:
         probe = self._draw(self.expert, 2, self._step_generator(9, 0))
         with torch.no_grad():
@@ -176,11 +174,13 @@ class DWBCCallback(WeightingCallback):
     @override
     def state_dict(self) -> dict[str, Any]:
         assert self.discriminator is not None and self._optimizer is not None
-        return {"discriminator": self.discriminator.state_dict(), "optimizer": self._optimizer.state_dict(),
-                "num_steps": self._num_steps, "data": self._data_fingerprint()}
+        # DWBC's weights depend on the policy's log-likelihood, so none is kept per union sample
+        # (the base state's weights are None).
+        return {**self._base_state(), "discriminator": self.discriminator.state_dict(),
+                "optimizer": self._optimizer.state_dict(), "num_steps": self._num_steps}  # fmt: skip
 
     def _load(self, state: dict[str, Any]) -> None:
-        self._check_data(state)
+        self._load_base_state(state)
         assert self.discriminator is not None and self._optimizer is not None
         self.discriminator.load_state_dict(state["discriminator"])
         self._optimizer.load_state_dict(state["optimizer"])

@@ -147,7 +147,7 @@ def test_demodice_needs_trajectory_data() -> None:
     # Explicit initial states replace the flags.
     cb = small_callback(expert, union, init_key=None, initial_states=supp["obs"][:3])
     quiet_trainer(max_steps=2, callbacks=[cb]).fit(TinyPolicy(), DataLoader(union, batch_size=8, collate_fn=batch_collate))
-    assert cb._num_disc_steps == 2
+    assert cb.cost is not None and cb.cost.num_steps == 2
 
 
 def run(out: Path, epochs: int, ckpt: Path | None = None) -> tuple[DemoDICECallback, TinyPolicy]:

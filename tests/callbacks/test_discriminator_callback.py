@@ -84,18 +84,18 @@ def test_joint_disc_update_every_steps_the_discriminator_on_every_kth_batch() ->
                                disc_update_every=3)
     model = TinyClassifier()
     quiet_trainer(max_epochs=2, callbacks=[cb]).fit(model, loader(union))  # 5 batches per epoch
-    assert cb._num_disc_steps == 4  # batches 0, 3, 6, 9 of 10
+    assert cb.in_sample is not None and cb.in_sample.num_steps == 4  # batches 0, 3, 6, 9 of 10
     assert len(model.seen_weights) == 10 and all(torch.isfinite(w).all() for w in model.seen_weights)
 
 
 def test_lazy_gradient_penalty_is_applied_on_every_kth_discriminator_step(monkeypatch) -> None:
-    import lightning_iswbc.callbacks.discriminator as mod
+    import lightning_iswbc.discriminator as mod
 
     calls: list[int] = []
     real = mod.gradient_penalty_interpolates
 
     def spy(*args, **kwargs):  # type: ignore[no-untyped-def]
-        calls.append(cb._num_disc_steps)
+        calls.append(cb.in_sample.num_steps)  # type: ignore[union-attr]
         return real(*args, **kwargs)
 
     monkeypatch.setattr(mod, "gradient_penalty_interpolates", spy)

@@ -36,7 +36,8 @@ def test_resume_is_exact(tmp_path: Path, schedule: str, resampling: bool) -> Non
     cb_res, model_res, s_res = run(tmp_path / "res", 4, schedule, resampling, ckpt=tmp_path / "part" / "last.ckpt")
     assert cb_full.weights is not None and cb_res.weights is not None
     assert torch.equal(cb_full.weights, cb_res.weights)
-    assert cb_res._num_disc_steps == cb_full._num_disc_steps
+    assert cb_res.in_sample is not None and cb_full.in_sample is not None
+    assert cb_res.in_sample.num_steps == cb_full.in_sample.num_steps
     for a, b in zip(model_full.parameters(), model_res.parameters()):
         assert torch.equal(a, b)
     for a, b in zip(cb_full.discriminator.parameters(), cb_res.discriminator.parameters()):  # type: ignore[union-attr]
