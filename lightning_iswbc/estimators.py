@@ -28,10 +28,14 @@ Estimators, by name (:func:`make_estimator`):
   cross-fitted ``x``-only ratio (or, with ``residual=True``, a residual on top of a marginal
   discriminator): what imitation from one trajectory needs;
 - ``"factorised"``: :class:`FactorisedClassifierRatio`, ``p_E(y|x) / p_U(y|x)`` from cross-fitted
-  classifier heads, refined in rounds, for discrete targets (labels, discrete actions).
+  classifier heads, refined in rounds, for discrete targets (labels, discrete actions);
+- ``"mixture"``: :class:`MixtureActionRatio`, the union's action at a state as the trusted
+  policy's or uniform noise, fitted by EM from the trusted samples outwards, for continuous
+  actions whose noise does not depend on the state.
 
-The in-sample discriminator of the paper (joint/pretrain/refresh, gradient penalties) stays
-inside :class:`~lightning_iswbc.DiscriminatorCallback` as ``estimator="paper"``.
+The in-sample discriminator of the paper (joint/pretrain/refresh, gradient penalties) is
+:class:`~lightning_iswbc.InSampleDiscriminator` (``lightning_iswbc.discriminator``), which
+:class:`~lightning_iswbc.DiscriminatorCallback` uses as ``estimator="paper"``.
 """
 
 from __future__ import annotations
@@ -1212,6 +1216,15 @@ def _check_common(folds: int, steps: int, batch_size: int) -> None:
 
 
 ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
+
+#: What ``DiscriminatorCallback(estimator="auto")`` fits for continuous targets. The best mixture
+#: measured (``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``) tied it on the MuJoCo table
+#: (76.7% against 76.6% normalised, the mean of the 8 noisy-expert and expert & random cells, 5 seeds),
+#: winning 3 cells and losing 3, so the conditional ratio stays (recipes/mujoco/README.md, "The
+#: mixture with a first-round floor on the whole table").
+CONTINUOUS_DEFAULT = "conditional"
+#: What it fits for discrete targets (labels, discrete actions).
+DISCRETE_DEFAULT = "factorised"
 
 
 def _option(text: str) -> int | float | bool | str | tuple[int, ...]:

@@ -15,7 +15,13 @@ from typing_extensions import override
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
 from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, Penalty, TargetEmbedding
-from lightning_iswbc.estimators import FitContext, RatioEstimator, make_estimator
+from lightning_iswbc.estimators import (
+    CONTINUOUS_DEFAULT,
+    DISCRETE_DEFAULT,
+    FitContext,
+    RatioEstimator,
+    make_estimator,
+)
 from lightning_iswbc.functional.weights import _check_clip, importance_weights
 from lightning_iswbc.module import HasFeatures, require_method
 from lightning_iswbc.sampler import ImportanceWeightedSampler
@@ -33,8 +39,10 @@ class DiscriminatorCallback(WeightingCallback):
 
     Estimators (``estimator=``):
         - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
-          ``"onehot"``/``"random_projection"``), ``"conditional"`` for continuous ones, and
-          ``"paper"`` when ``schedule="joint"`` is asked for.
+          ``"onehot"``/``"random_projection"``), ``"conditional"`` for continuous ones
+          (:data:`~lightning_iswbc.estimators.DISCRETE_DEFAULT`,
+          :data:`~lightning_iswbc.estimators.CONTINUOUS_DEFAULT`), and ``"paper"`` when
+          ``schedule="joint"`` is asked for.
         - ``"paper"``: the published in-sample discriminator, with every schedule and penalty
           below. It memorises a small trusted set (``disc/...`` diagnostics show it).
         - ``"crossfit"``, ``"conditional"``, ``"factorised"``, ``"mixture"``, or any
@@ -387,7 +395,7 @@ class DiscriminatorCallback(WeightingCallback):
         else:
             if estimator == "auto":
                 discrete = num_classes is not None or not isinstance(target_embedding, str) or target_embedding != "identity"
-                estimator = "factorised" if discrete else "conditional"
+                estimator = DISCRETE_DEFAULT if discrete else CONTINUOUS_DEFAULT
             kwargs: dict[str, Any] = {}
             if tuple(hidden_sizes) != (256, 256):
                 kwargs["hidden_sizes"] = tuple(hidden_sizes)
