@@ -3,7 +3,8 @@
 Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
 With ISWBC_ESTIMATOR=factorised (or conditional, or mixture or product: continuous actions and a linear
 policy) the callback uses that cross-fitted estimator, refitted every epoch, instead of the
-paper's joint discriminator.
+paper's joint discriminator; with ISWBC_ESTIMATOR=demodice it is DemoDICECallback (its cost network,
+the same in-sample discriminator, and ν) on trajectory data.
 Each rank writes OUT_DIR/rank{r}.pt with the union weights, the indices it trained on per
 epoch, the sampler's global draw per epoch, and the final parameters.
 """
@@ -20,9 +21,17 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent / "callbacks"))
 from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_noise_problem  # noqa: E402
+from test_demodice import chain_problem  # noqa: E402
 
-from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union  # noqa: E402
+from lightning_iswbc import (  # noqa: E402
+    DemoDICECallback,
+    DiscriminatorCallback,
+    ImportanceWeightedSampler,
+    batch_collate,
+    make_union,
+)
 from lightning_iswbc.estimators import (  # noqa: E402
     ConditionalRatio,
     FactorisedClassifierRatio,
@@ -52,6 +61,15 @@ class RegressionRecorder(SeenRecorder, TinyRegressor):
     pass
 
 
+class ChainRecorder(RegressionRecorder):
+    """The same linear policy on the chain problem's 2-d states."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.net = torch.nn.Linear(2, 2)
+
+
 class DrawRecorder(L.Callback):
     def __init__(self, sampler: ImportanceWeightedSampler) -> None:
         self.sampler, self.draws = sampler, {}
@@ -63,10 +81,14 @@ class DrawRecorder(L.Callback):
 def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     torch.set_num_threads(1)
     mixture = os.environ.get("ISWBC_ESTIMATOR") in ("mixture", "product")  # continuous actions
-    expert, supp, bad = action_noise_problem() if mixture else label_noise_problem()
+    demodice = os.environ.get("ISWBC_ESTIMATOR") == "demodice"  # trajectories
+    expert, supp, bad = chain_problem() if demodice else action_noise_problem() if mixture else label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
-    if mixture:
+    cb: DiscriminatorCallback | DemoDICECallback
+    if demodice:
+        cb = DemoDICECallback(expert, union, hidden_sizes=(16,), nu_hidden_sizes=(16,), batch_size=32, sampler=sampler)
+    elif mixture:
         est_m: RatioEstimator = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16,
                                                    hidden_sizes=(8,))  # fmt: skip
         if os.environ["ISWBC_ESTIMATOR"] == "product":
@@ -83,7 +105,7 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(16,),
                                    batch_size=32, gradient_penalty="interpolates", sampler=sampler)
     draws = DrawRecorder(sampler)
-    model = RegressionRecorder() if mixture else Recorder()
+    model = ChainRecorder() if demodice else RegressionRecorder() if mixture else Recorder()
     trainer = L.Trainer(
         accelerator="cpu", devices=2, strategy="ddp", max_epochs=max_epochs, logger=False,
         enable_progress_bar=False, enable_model_summary=False,
@@ -106,7 +128,8 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
             "seen": model.seen,
             "draws": draws.draws,
             "params": [p.detach().clone() for p in model.parameters()],
-            "disc": [] if cb.discriminator is None else [p.detach().clone() for p in cb.discriminator.parameters()],
+            "disc": [] if cb.discriminator is None else [p.detach().clone() for p in cb.discriminator.parameters()]
+            + ([p.detach().clone() for p in cb.nu.parameters()] if isinstance(cb, DemoDICECallback) and cb.nu else []),
         },
         out / f"rank{trainer.global_rank}.pt",
     )
