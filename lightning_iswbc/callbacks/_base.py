@@ -159,9 +159,8 @@ class WeightingCallback(Callback):
         self._device = torch.device("cpu")
         self._world_size = 1
         self._rank = 0
-        # The subclass's weighting networks are built once the module is known (then
-        # _apply_pending_state sets _built);
-        # a checkpoint restored before then waits in _pending_state.
+        # The subclass's weighting networks are built once the module is known (_apply_pending_state
+        # then sets _built); a checkpoint restored before then waits in _pending_state.
         self._built = False
         self._pending_state: dict[str, Any] | None = None
         # Checked once per fit: the loader draws from `sampler`; training_step reads the weight.

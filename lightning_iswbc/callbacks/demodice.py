@@ -198,10 +198,10 @@ class DemoDICECallback(WeightingCallback):
         n = len(index)
         expert = self._draw(self.expert, n, self._step_generator(0, cost.num_steps))
         g = self._step_generator(3, cost.num_steps)
+        s, s_next = self._encode(pl_module, batch[self.input_key]), self._encode(pl_module, batch[self.next_input_key])
         # The cost step; the union batch's pre-update logits are the reward.
         reward = demodice_reward(cost.step(self._encode(pl_module, expert[self.input_key]), expert[self.target_key],
-                                           self._encode(pl_module, batch[self.input_key]), batch[self.target_key]))
-        s, s_next = self._encode(pl_module, batch[self.input_key]), self._encode(pl_module, batch[self.next_input_key])
+                                           s, batch[self.target_key]))  # fmt: skip
         s0 = self._encode(pl_module, self._draw_initial_states(n, g))
         with torch.enable_grad():
             values = self._nu(torch.cat([s, s_next, s0]))
