@@ -215,6 +215,17 @@ class Discriminator(nn.Module):
 Penalty = Literal["interpolates", "points"]
 
 
+def check_penalty(gradient_penalty: str | None, gp_coef: float, gp_every: int) -> None:
+    """Raise on a gradient-penalty configuration :class:`InSampleDiscriminator` cannot run (the
+    callbacks call it at construction, before the discriminator is built at setup)."""
+    if gradient_penalty not in (None, "interpolates", "points"):
+        raise ValueError(f"`gradient_penalty` should be 'interpolates', 'points' or None, got {gradient_penalty!r}")
+    if gp_coef < 0:
+        raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
+    if gp_every < 1:
+        raise ValueError(f"`gp_every` should be >= 1, got {gp_every}")
+
+
 class InSampleDiscriminator:
     """The paper's discriminator estimator, fitted in sample: it owns a :class:`Discriminator`, its
     optimiser, the step (logistic loss, expert = 1, union = 0, with an optional gradient penalty),
@@ -253,12 +264,7 @@ class InSampleDiscriminator:
         generator: Callable[[int], torch.Generator] | None = None,
         all_reduce_grads: Callable[[Iterable[nn.Parameter]], None] | None = None,
     ) -> None:
-        if gradient_penalty not in (None, "interpolates", "points"):
-            raise ValueError(f"`gradient_penalty` should be 'interpolates', 'points' or None, got {gradient_penalty!r}")
-        if gp_coef < 0:
-            raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
-        if gp_every < 1:
-            raise ValueError(f"`gp_every` should be >= 1, got {gp_every}")
+        check_penalty(gradient_penalty, gp_coef, gp_every)
         self.network = network
         kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
         self.optimizer = optimizer_class(network.parameters(), **kwargs)

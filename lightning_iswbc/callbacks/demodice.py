@@ -13,7 +13,7 @@ from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch
-from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, TargetEmbedding
+from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, TargetEmbedding, check_penalty
 from lightning_iswbc.functional.demodice import (
     demodice_advantage,
     demodice_nu_loss,
@@ -100,8 +100,7 @@ class DemoDICECallback(WeightingCallback):
     ) -> None:
         super().__init__(expert, union, input_key=input_key, target_key=target_key, batch_size=batch_size,
                          sampler=sampler, seed=seed, name=name)  # fmt: skip
-        if gp_coef < 0:
-            raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
+        check_penalty("interpolates", gp_coef, 1)
         if alpha <= -1:
             raise ValueError(f"`alpha` should be > -1, got {alpha}")
         if not 0 <= gamma < 1:

@@ -14,7 +14,13 @@ from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
 from lightning_iswbc.data import UnionDataset
-from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, Penalty, TargetEmbedding
+from lightning_iswbc.discriminator import (
+    Discriminator,
+    InSampleDiscriminator,
+    Penalty,
+    TargetEmbedding,
+    check_penalty,
+)
 from lightning_iswbc.estimators import (
     CONTINUOUS_DEFAULT,
     DISCRETE_DEFAULT,
@@ -184,12 +190,7 @@ class DiscriminatorCallback(WeightingCallback):
             raise ValueError(f"`disc_update_every` should be >= 1, got {disc_update_every}")
         if refresh_every_n_epochs < 1:
             raise ValueError(f"`refresh_every_n_epochs` should be >= 1, got {refresh_every_n_epochs}")
-        if gradient_penalty not in (None, "interpolates", "points"):
-            raise ValueError(f"`gradient_penalty` should be 'interpolates', 'points' or None, got {gradient_penalty!r}")
-        if gp_coef < 0:
-            raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
-        if gp_every < 1:
-            raise ValueError(f"`gp_every` should be >= 1, got {gp_every}")
+        check_penalty(gradient_penalty, gp_coef, gp_every)
         if delta < 0:
             raise ValueError(f"`delta` should be >= 0, got {delta}")
         _check_clip(clip_max, clip_min)
