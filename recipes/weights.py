@@ -14,8 +14,10 @@ Run::
 
 An estimator may carry keyword arguments: ``conditional@marginal_floor=0.1@folds=3@hidden_sizes=64x64@residual=true``.
 
-Data: ``digits:KIND:RATE`` (the main job's data) or ``mujoco:ENV:SETTING`` (the MuJoCo recipe's,
-built from the committed experts; needs the ``mujoco`` extra). ``paper`` is the in-sample
+Data: ``digits:KIND:RATE`` (the main job's data) or ``mujoco:ENV:SETTING[:SUBSAMPLE]`` (the MuJoCo
+recipe's, built from the committed experts; needs the ``mujoco`` extra; ``SUBSAMPLE`` keeps every
+n-th step of the trusted trajectory, the recipe's ``--subsample``: 20 unless given, 1 is the paper's
+protocol). ``paper`` is the in-sample
 discriminator fitted for ``--paper-steps`` steps before training (its ``pretrain`` schedule).
 """
 
@@ -68,9 +70,13 @@ def load(spec: str, seed: int) -> tuple[dict, dict, torch.Tensor, bool]:
         from recipes.mujoco.train import load_data
 
         env, _, setting = rest.partition(":")
-        data = load_data(MujocoConfig(env=env, setting=setting, seed=seed))
+        setting, _, every = setting.partition(":")
+        if every and not (every.isdigit() and int(every) > 0):
+            raise ValueError(f"mujoco:ENV:SETTING:SUBSAMPLE takes a positive whole SUBSAMPLE, got {every!r} in {spec!r}")
+        data = load_data(MujocoConfig(env=env, setting=setting, seed=seed, subsample=int(every or 20)))
         return data.expert, data.supplementary, data.is_corrupted, False
-    raise ValueError(f"--data entries look like digits:symmetric:0.4 or mujoco:Hopper-v5:noisy_expert, got {spec!r}")
+    raise ValueError("--data entries look like digits:symmetric:0.4, mujoco:Hopper-v5:noisy_expert or "
+                     f"mujoco:Hopper-v5:noisy_expert:1, got {spec!r}")
 
 
 def fit(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimator: str, seed: int,

@@ -26,3 +26,11 @@ def test_weights_command_writes_one_row_per_estimator(tmp_path: Path) -> None:
 def test_weights_command_rejects_unknown_estimators() -> None:
     with pytest.raises(SystemExit):
         main(["--estimators", "magic"])
+
+
+@pytest.mark.parametrize("spec", ["mujoco:Hopper-v5:noisy_expert:0", "mujoco:Hopper-v5:noisy_expert:every"])
+def test_weights_command_rejects_a_bad_subsample(spec: str) -> None:
+    from recipes.weights import load
+
+    with pytest.raises(ValueError, match="positive whole SUBSAMPLE"):
+        load(spec, seed=0)
