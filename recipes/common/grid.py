@@ -19,7 +19,9 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,6 +111,25 @@ def pending(cells: Sequence[Cell], out: Path, legacy: dict[str, Any] | None = No
     return todo
 
 
+class _terminate_raises:  # noqa: N801 (a context manager, used like a function)
+    """SIGTERM raises ``SystemExit`` while a process pool runs, so the pool's ``__exit__`` stops its
+    workers: the default action kills this process at once and leaves them running (orphans that
+    go on writing into the same run's files as a rerun)."""
+
+    def __enter__(self) -> None:
+        self.previous = None
+        if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
+
+            def stop(signum: int, frame: Any) -> None:
+                raise SystemExit(128 + signum)
+
+            self.previous = signal.signal(signal.SIGTERM, stop)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+
+
 def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str | Path, *, jobs: int = 1,
              progress: bool = True, verbose: bool = False, line: Callable[[dict[str, Any]], str] | None = None,
              legacy: dict[str, Any] | None = None) -> tuple[list[dict[str, Any]], int]:  # fmt: skip
@@ -139,7 +160,6 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
     failed = 0
     if todo:
         with GridProgress([c.label for c in todo], enabled=progress) as bar:
-
             # On a terminal the bar says how the last run ended; a log file (or --no-progress) gets a line per run.
             lines = not (progress and sys.stdout.isatty())
 
@@ -158,7 +178,7 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
                         show(c, *_call(_work, fn, c.args, c.settings, str(_path(out, c)), verbose))
             else:
                 ctx = mp.get_context("spawn")
-                with ctx.Pool(jobs, maxtasksperchild=1) as pool:
+                with _terminate_raises(), ctx.Pool(jobs, maxtasksperchild=1) as pool:
                     handles = [pool.apply_async(_work, (fn, c.args, c.settings, str(_path(out, c)), verbose)) for c in todo]
                     for c, h in zip(todo, handles):
                         with bar.run(c.label):  # runs finish in about this order

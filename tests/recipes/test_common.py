@@ -113,3 +113,51 @@ def test_results_tables_and_csv(tmp_path: Path) -> None:
     path = write_csv(tmp_path / "results.csv", rows)
     back = read_csv(path)
     assert list(back[0]) == ["m", "g", "acc"] and back[1]["acc"] == "0.7"  # the curve stays in the per-run file
+
+
+GRID_SCRIPT = """
+import os, sys, time
+from recipes.common.grid import Cell, run_grid
+
+def sleeper(i, folder):
+    with open(os.path.join(folder, f"pid{i}"), "w") as f:
+        f.write(str(os.getpid()))
+    time.sleep(120)
+    return {"i": i}
+
+if __name__ == "__main__":
+    run_grid([Cell(f"c{i}", f"c{i}", (i, sys.argv[1])) for i in range(2)], sleeper, sys.argv[1], jobs=2, progress=False)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "State:\tZ" not in state  # a zombie has stopped; only its exit status is left
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads process states from /proc")
+def test_grid_stopped_with_sigterm_stops_its_workers(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "grid_script.py"
+    script.write_text(GRID_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    pids = [tmp_path / "pid0", tmp_path / "pid1"]
+    deadline = time.monotonic() + 120
+    while not all(p.exists() and p.read_text() for p in pids):
+        assert proc.poll() is None and time.monotonic() < deadline, "the workers did not start"
+        time.sleep(0.2)
+    workers = [int(p.read_text()) for p in pids]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) != 0
+    deadline = time.monotonic() + 30
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers), "SIGTERM to the grid left its workers running"
+    assert not list((tmp_path / "runs").glob("*.json"))
