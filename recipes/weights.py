@@ -3,7 +3,9 @@
 For each data set and estimator it fits the weights exactly as ``DiscriminatorCallback`` does
 before training and reports what matters about them: the effective sample size, the mean
 weight on trusted, clean and corrupted samples, how well the weights rank clean above corrupted
-supplementary samples (AUC; the data sets here know their corruption), the memorisation gauge
+supplementary samples (AUC; the data sets here know their corruption), the share of clean and of
+trusted samples all but dropped (weight under half the largest; the trusted share needs no
+corruption flag, and for a cross-fitted estimator it is measured out of fold), the memorisation gauge
 (weight a member gives trusted samples it trained on / the weight they get held out) and the
 estimator's held-out loss, and the seconds it took.
 
@@ -39,7 +41,7 @@ from lightning_iswbc import DiscriminatorCallback, batch_collate, make_union, we
 from lightning_iswbc.estimators import ESTIMATORS, make_estimator
 
 COLUMNS = ("ess", "mean_w_trusted", "mean_w_clean", "mean_w_corrupted", "auc_clean_vs_corrupted", "dropped_clean",
-           "memorisation", "heldout_loss", "seconds")  # fmt: skip
+           "dropped_trusted", "memorisation", "heldout_loss", "seconds")  # fmt: skip
 
 
 class NullLearner(L.LightningModule):
@@ -113,11 +115,13 @@ def measure(expert: dict, supp: dict, bad: torch.Tensor, discrete: bool, estimat
     assert w is not None and corrupted is not None
     clean = ~cb.union.is_expert & ~corrupted
     share = float(dropped(w)[clean].float().mean()) if bool(clean.any()) else float("nan")
+    trusted = float(dropped(w)[cb.union.is_expert].float().mean())  # needs no corruption flag
     return {"ess": m["weights/ess"], "mean_w_trusted": m["weights/mean_expert"],
             "mean_w_clean": m.get("weights/mean_clean", float("nan")),
             "mean_w_corrupted": m.get("weights/mean_corrupted", float("nan")),
             "auc_clean_vs_corrupted": m.get("weights/auc_clean_vs_corrupted", float("nan")),
-            "dropped_clean": share, "memorisation": gauge, "heldout_loss": held, "seconds": seconds}  # fmt: skip
+            "dropped_clean": share, "dropped_trusted": trusted, "memorisation": gauge, "heldout_loss": held,
+            "seconds": seconds}  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]]) -> str:

@@ -16,6 +16,7 @@ def test_weights_command_writes_one_row_per_estimator(tmp_path: Path) -> None:
     assert [r["estimator"] for r in rows] == ["paper", "crossfit@steps=20", "factorised@steps=30@rounds=0"]
     for r in rows:
         assert 0 < r["ess"] <= 1 and r["seconds"] > 0
+        assert 0 <= r["dropped_trusted"] <= 1
     assert rows[2]["auc_clean_vs_corrupted"] > 0.6  # even 30 steps of heads find pair-flipped labels
     assert rows[1]["memorisation"] == rows[1]["memorisation"]  # cross-fitted estimators report the gauge
     md = (tmp_path / "results.md").read_text()
