@@ -30,7 +30,15 @@ from sklearn.datasets import load_digits
 from torch import nn
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, UnionDataset, batch_collate, make_union, weighted_mean
+from lightning_iswbc import (
+    DiscriminatorCallback,
+    ImportanceWeightedSampler,
+    TensorDictDataset,
+    UnionDataset,
+    batch_collate,
+    make_union,
+    weighted_mean,
+)
 from lightning_iswbc.estimators import FactorisedClassifierRatio
 from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, run_grid
@@ -89,6 +97,11 @@ class Config:
     (shared backbone, gradient stopped) and is re-fitted every ``refresh_every`` epochs."""
     refresh_every: int = 10
     """``iswbc_paper`` with ``disc_input="classifier"``: epochs between discriminator refits."""
+    resample: bool = False
+    """``iswbc``/``iswbc_paper``: apply the weights by drawing each batch ∝ weight
+    (``ImportanceWeightedSampler``, one union's worth of draws per epoch) instead of weighting the
+    loss, so a batch holds as many kept samples as the oracle's. The other methods have no weights
+    and ignore it."""
 
 
 # ---------------------------------------------------------------------------- data
@@ -163,6 +176,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
     assert isinstance(expert, dict) and isinstance(supp, dict) and isinstance(flags, torch.Tensor)
     callbacks: list[L.Callback] = []
     disc = None
+    sampler = None
     if method == "bc":
         train = TensorDictDataset(expert)
     elif method == "oracle":
@@ -170,11 +184,13 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
         train = TensorDictDataset({k: torch.cat([expert[k], supp[k][clean]]) for k in expert})
     elif method in ("nbcu", "iswbc", "iswbc_paper"):
         train = make_union(expert, supp, is_corrupted=flags)
+        if cfg.resample and method != "nbcu":
+            sampler = ImportanceWeightedSampler(torch.ones(len(train)), num_samples=len(train), seed=seed)
         if method == "iswbc":  # the library's default: the cross-fitted factorised estimator
             est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds,
                                             refine=cfg.refine)  # fmt: skip
             disc = DiscriminatorCallback(expert, train, target_embedding="onehot", num_classes=10, estimator=est,
-                                         clip_max=cfg.clip_max, delta=cfg.delta, seed=seed)  # fmt: skip
+                                         clip_max=cfg.clip_max, delta=cfg.delta, seed=seed, sampler=sampler)  # fmt: skip
             callbacks.append(disc)
         elif method == "iswbc_paper":
             disc = DiscriminatorCallback(
@@ -184,6 +200,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
                 pretrain_steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
                 batch_size=cfg.batch_size, clip_max=cfg.clip_max,
                 optimizer_kwargs={"lr": cfg.disc_lr, "weight_decay": cfg.disc_weight_decay}, seed=seed,
+                sampler=sampler,
             )
             callbacks.append(disc)
     else:
@@ -196,8 +213,11 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
         enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=verbose, callbacks=callbacks,
     )
     start = time.time()
-    loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
-                        generator=torch.Generator().manual_seed(seed))
+    if sampler is not None:
+        loader = DataLoader(train, batch_size=cfg.batch_size, sampler=sampler, collate_fn=batch_collate)
+    else:
+        loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
+                            generator=torch.Generator().manual_seed(seed))  # fmt: skip
     trainer.fit(model, loader)
     test = data["test"]
     assert isinstance(test, dict)

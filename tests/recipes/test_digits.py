@@ -98,3 +98,16 @@ def test_every_run_logs_its_metrics(tmp_path: Path, logger: str) -> None:
         from recipes.digits.run import main
 
         assert_round_trip(main, tmp_path, tmp_path / "again", "--no-progress")
+
+
+def test_resample_draws_the_isw_batches_by_weight() -> None:
+    from recipes.digits.run import Config, run_one
+
+    tiny = {"steps": 40, "estimator_steps": 30, "refine_steps": 30, "rounds": 1}
+    rows = [run_one("iswbc", "pairflip", 0.6, 0, Config(**tiny, resample=r)) for r in (False, True)]
+    # Same weights (the estimator does not see how they are applied), other batches: another classifier.
+    assert rows[0]["mean_w_corrupted"] == rows[1]["mean_w_corrupted"]
+    assert rows[0]["accuracy"] != rows[1]["accuracy"]
+    # The methods without weights ignore it: NBCU's run is the same with or without.
+    nbcu = [run_one("nbcu", "pairflip", 0.6, 0, Config(**tiny, resample=r))["accuracy"] for r in (False, True)]
+    assert nbcu[0] == nbcu[1]
