@@ -56,6 +56,7 @@ __all__ = [
     "ConditionalRatio",
     "CrossFitDiscriminator",
     "EnsembleMLP",
+    "EpisodePooled",
     "FactorisedClassifierRatio",
     "FitContext",
     "FoldSplit",
@@ -1153,6 +1154,79 @@ class ProductRatio(RatioEstimator):
             q.load_state_dict(st)
 
 
+class EpisodePooled(RatioEstimator):
+    """Another estimator's weights pooled over each episode: ``w_i ← (1 − λ) w_i + λ · mean_{j ∈ ep(i)} w_j``.
+
+    For corruption that comes **a whole trajectory at a time**: a worse demonstrator, a random
+    policy's runs, an expert whose actions were replaced for a whole episode (the paper's noisy
+    expert and expert & random settings, DemoDICE's mixed data sets). A transition-level estimator
+    drops the clean transitions it predicts worst, and on locomotion those are an episode's first
+    steps, where the walker gets going (the mixture drops all of Walker2d's first steps and about
+    half of steps 5–50, held-out trusted ones too); pooled, each transition gets its episode's
+    mean weight, so a clean episode is kept whole and a noisy one dropped whole. Wrong for
+    corruption inside episodes (a few actions replaced here and there): there ``λ < 1`` only
+    shrinks towards the episode, or leave it off.
+
+    Episodes are read from the union's boolean field ``init_key`` (true at an episode's first
+    sample; the MuJoCo recipe's data and DemoDICE's carry ``is_init``); the trusted part and the
+    supplementary part never share an episode.
+
+    Args:
+        inner: the estimator whose weights are pooled.
+        strength: ``λ`` in ``(0, 1]``.
+        init_key: the union's episode-start field.
+
+    Example:
+        >>> make_estimator("mixture@pool_episodes=1").name
+        'mixture+episodes'
+    """
+
+    def __init__(self, inner: RatioEstimator, strength: float = 1.0, init_key: str = "is_init") -> None:
+        super().__init__()
+        if not isinstance(inner, RatioEstimator):
+            raise ValueError(f"EpisodePooled pools a RatioEstimator's weights, got {inner!r}")
+        if not 0.0 < strength <= 1.0:
+            raise ValueError(f"`strength` (pool_episodes) should be in (0, 1], got {strength}")
+        self.inner, self.strength, self.init_key = inner, float(strength), init_key
+        self.name = f"{inner.name}+episodes"
+
+    def episodes(self, ctx: FitContext) -> Tensor:
+        """Each union sample's episode number ``[n]`` (0, 1, ...), from ``init_key`` and the union's parts."""
+        key = self.init_key
+
+        def starts(b: dict[str, Any]) -> Tensor:
+            if key not in b:
+                raise ValueError(f"pooling weights over episodes needs each sample's episode start: a boolean field "
+                                 f"{key!r} in the union (true at an episode's first sample), but its batches have "
+                                 f"{sorted(b)}; add it to both data dicts before make_union, or drop pool_episodes")  # fmt: skip
+            return b[key].reshape(len(b[key]), -1)[:, 0].float().to(ctx.device)
+
+        first = ctx.over_union(starts, ctx.inference_batch_size, 1).reshape(-1).cpu() > 0.5
+        is_e = ctx.union.is_expert.cpu()
+        first[0] = True
+        first[1:] |= is_e[1:] != is_e[:-1]  # the trusted and supplementary parts never share an episode
+        return torch.cumsum(first.long(), 0) - 1
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        log_w = self.inner.fit(ctx)
+        ep = self.episodes(ctx).to(log_w.device)
+        top = log_w.max()
+        w = (log_w - top).exp()
+        n_ep = int(ep.max()) + 1
+        mean = torch.zeros(n_ep, dtype=w.dtype, device=w.device).index_add_(0, ep, w) / torch.bincount(ep, minlength=n_ep)
+        pooled = (1 - self.strength) * w + self.strength * mean[ep]
+        self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep)}
+        self._fits += 1
+        return (pooled.clamp_min(1e-30).log() + top).clamp(min=-30.0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "inner": self.inner.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.inner.load_state_dict(state.get("inner", {}))
+
+
 def through_channel(log_p: Tensor, log_t: Tensor, y: Tensor) -> Tensor:
     """``log Σ_y p(y|x_i) T[y, ỹ_i]`` ``[n]``: the observed labels ``ỹ`` ``[n]`` under clean-label
     log-probabilities ``log_p`` ``[n, C]`` passed through the channel ``log T`` ``[C, C]``."""
@@ -1248,7 +1322,8 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     by ``*`` multiply their weights (:class:`ProductRatio`), each with its own options.
 
     The name may carry options, ``@``-separated, as a command line writes them:
-    ``"conditional@marginal_power=0.5@hidden_sizes=64x64"``.
+    ``"conditional@marginal_power=0.5@hidden_sizes=64x64"``. ``pool_episodes=λ`` is not the
+    estimator's: it wraps it in :class:`EpisodePooled` (weights pooled over each episode).
 
     Example:
         >>> make_estimator("conditional", folds=3).name
@@ -1259,12 +1334,18 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     if "*" in name:
         return ProductRatio(*(make_estimator(part, **kwargs) for part in name.split("*")))
     name, *opts = name.split("@")
+    pool: float | None = None
     for o in opts:
         key, eq, value = o.partition("=")
         if not eq or not key:
             raise ValueError(f"estimator options are written key=value, got {o!r} in {name!r}")
         v = _option(value)
+        if key == "pool_episodes":  # not the estimator's own option: EpisodePooled around it
+            pool = float(v)  # type: ignore[arg-type]
+            continue
         kwargs[key] = (v,) if key == "hidden_sizes" and isinstance(v, int) else v  # one hidden layer
+    if pool is not None:
+        return EpisodePooled(make_estimator(name, **kwargs), strength=pool)
     if name == "crossfit":
         return CrossFitDiscriminator(**kwargs)
     if name == "conditional":

@@ -17,10 +17,13 @@ from lightning_iswbc.estimators import (
     ConditionalRatio,
     CrossFitDiscriminator,
     EnsembleMLP,
+    EpisodePooled,
     FactorisedClassifierRatio,
+    FitContext,
     FoldSplit,
     MixtureActionRatio,
     ProductRatio,
+    RatioEstimator,
     fit_label_channel,
     make_estimator,
 )
@@ -503,3 +506,42 @@ def test_mixture_refit_floor_brings_back_clean_actions_at_states_the_trusted_set
         MixtureActionRatio(refit_floor=1.0)
     with pytest.raises(ValueError, match="`floor_rounds` should be >= 0"):
         MixtureActionRatio(floor_rounds=-1)
+
+
+class FixedRatio(RatioEstimator):
+    """Returns given log-ratios: the pooling arithmetic, exactly."""
+
+    name = "fixed"
+
+    def __init__(self, log_w: torch.Tensor) -> None:
+        super().__init__()
+        self.log_w = log_w
+
+    def fit(self, ctx: FitContext) -> torch.Tensor:
+        self.diagnostics = {"disc/fixed": 1.0}
+        return self.log_w.clone()
+
+
+def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
+    # Trusted: one episode of 4; supplementary: two episodes of 3 (is_init marks their first samples).
+    expert = {"obs": torch.randn(4, 2), "action": torch.zeros(4, 1), "is_init": torch.tensor([True, False, False, False])}
+    supp = {"obs": torch.randn(6, 2), "action": torch.zeros(6, 1),
+            "is_init": torch.tensor([True, False, False, True, False, False])}  # fmt: skip
+    w = torch.tensor([1.0, 1.0, 1.0, 3.0, 2.0, 2.0, 0.5, 0.01, 0.01, 1.0])
+    for strength in (1.0, 0.5):
+        est = EpisodePooled(FixedRatio(w.log()), strength=strength)
+        cb = fit_weights(expert, supp, est, target_embedding="identity", clip_max=None, normalize=False)
+        assert cb.weights is not None
+        means = torch.tensor([1.5] * 4 + [1.5] * 3 + [0.34] * 3)  # episode means, trusted and supplementary apart
+        torch.testing.assert_close(cb.weights, (1 - strength) * w + strength * means)
+        assert est.diagnostics == {"disc/fixed": 1.0, "disc/pooled_episodes": 3.0}
+    assert est.state_dict()["inner"]["fits"] == 0  # FixedRatio does not count; the wrapper's own count does
+    est2 = make_estimator("mixture@outlier=auto@pool_episodes=0.5")
+    assert isinstance(est2, EpisodePooled) and est2.strength == 0.5 and est2.name == "mixture+episodes"
+    assert isinstance(est2.inner, MixtureActionRatio) and est2.inner.outlier == "auto"
+    with pytest.raises(ValueError, match="should be in \\(0, 1\\]"):
+        make_estimator("mixture@pool_episodes=0")
+    no_starts = {k: v for k, v in supp.items() if k != "is_init"}
+    with pytest.raises(ValueError, match="needs each sample's episode start"):
+        fit_weights({k: v for k, v in expert.items() if k != "is_init"}, no_starts, EpisodePooled(FixedRatio(w.log())),
+                    target_embedding="identity")  # fmt: skip
