@@ -1,7 +1,7 @@
 """Worker for the 2-process DDP test (run as a script; Lightning re-launches it per rank).
 
 Usage: python tests/ddp_worker.py OUT_DIR MAX_EPOCHS [CKPT_TO_RESUME]
-With ISWBC_ESTIMATOR=factorised (or conditional, or mixture or product: continuous actions and a linear
+With ISWBC_ESTIMATOR=factorised (or conditional, or mixture, product or pooled: continuous actions and a linear
 policy) the callback uses that cross-fitted estimator, refitted every epoch, instead of the
 paper's joint discriminator; with ISWBC_ESTIMATOR=demodice it is DemoDICECallback (its cost network,
 the same in-sample discriminator, and ν) on trajectory data.
@@ -34,6 +34,7 @@ from lightning_iswbc import (  # noqa: E402
 )
 from lightning_iswbc.estimators import (  # noqa: E402
     ConditionalRatio,
+    EpisodePooled,
     FactorisedClassifierRatio,
     MixtureActionRatio,
     ProductRatio,
@@ -80,9 +81,12 @@ class DrawRecorder(L.Callback):
 
 def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     torch.set_num_threads(1)
-    mixture = os.environ.get("ISWBC_ESTIMATOR") in ("mixture", "product")  # continuous actions
+    mixture = os.environ.get("ISWBC_ESTIMATOR") in ("mixture", "product", "pooled")  # continuous actions
     demodice = os.environ.get("ISWBC_ESTIMATOR") == "demodice"  # trajectories
     expert, supp, bad = chain_problem() if demodice else action_noise_problem() if mixture else label_noise_problem()
+    if os.environ.get("ISWBC_ESTIMATOR") == "pooled":  # episodes of 16 samples
+        for d in (expert, supp):
+            d["is_init"] = torch.arange(len(d["obs"])) % 16 == 0
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
     cb: DiscriminatorCallback | DemoDICECallback
@@ -93,6 +97,8 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
                                                    hidden_sizes=(8,))  # fmt: skip
         if os.environ["ISWBC_ESTIMATOR"] == "product":
             est_m = ProductRatio(ConditionalRatio(folds=3, steps=20, batch_size=16, hidden_sizes=(8,)), est_m)
+        elif os.environ["ISWBC_ESTIMATOR"] == "pooled":
+            est_m = EpisodePooled(est_m)
         cb = DiscriminatorCallback(expert, union, target_embedding="identity", estimator=est_m, schedule="refresh",
                                    refresh_every_n_epochs=1, sampler=sampler)
     elif os.environ.get("ISWBC_ESTIMATOR") in ("factorised", "conditional"):

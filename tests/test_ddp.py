@@ -22,7 +22,7 @@ def run_worker(out: Path, epochs: int, ckpt: Path | None = None, estimator: str 
     return [torch.load(out / f"rank{r}.pt", weights_only=False) for r in (0, 1)]
 
 
-@pytest.mark.parametrize("estimator", ["paper", "factorised", "conditional", "mixture", "product", "demodice"])
+@pytest.mark.parametrize("estimator", ["paper", "factorised", "conditional", "mixture", "product", "pooled", "demodice"])
 def test_ddp_weights_identical_shards_disjoint_and_resume_exact(tmp_path: Path, estimator: str) -> None:
     full = run_worker(tmp_path / "full", epochs=3, estimator=estimator)
     r0, r1 = full

@@ -260,8 +260,11 @@ def test_residual_conditional_ratio_finds_wrong_actions_away_from_the_trusted_st
 
 def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = None,  # type: ignore[no-untyped-def]
                   name: str = "factorised"):  # fmt: skip
-    continuous = name in ("mixture", "product")
+    continuous = name in ("mixture", "product", "pooled")
     expert, supp, bad = action_noise_problem() if continuous else label_noise_problem()
+    if name == "pooled":  # episodes of 16 samples
+        for d in (expert, supp):
+            d["is_init"] = torch.arange(len(d["obs"])) % 16 == 0
     union = make_union(expert, supp, is_corrupted=bad)
     est = (FactorisedClassifierRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,))
            if name == "factorised" else
@@ -270,6 +273,8 @@ def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = Non
            ProductRatio(ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,)),
                         MixtureActionRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,)))
            if name == "product" else
+           EpisodePooled(MixtureActionRatio(folds=3, steps=30, refine_steps=30, rounds=1, batch_size=16, hidden_sizes=(8,)))
+           if name == "pooled" else
            ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,), residual=name == "residual"))  # fmt: skip
     emb = "identity" if continuous else "onehot"
     cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=est, schedule=schedule,
@@ -284,7 +289,7 @@ def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = Non
 
 @pytest.mark.parametrize(("schedule", "name"), [("pretrain", "factorised"), ("refresh", "factorised"),
                                                  ("refresh", "conditional"), ("refresh", "residual"), ("refresh", "mixture"),
-                                                 ("refresh", "product")])
+                                                 ("refresh", "product"), ("refresh", "pooled")])
 def test_estimator_resume_is_exact(tmp_path: Path, schedule: str, name: str) -> None:
     cb_full, model_full = run_resumable(tmp_path / "full", 4, schedule, name=name)
     run_resumable(tmp_path / "part", 3, schedule, name=name)
