@@ -1173,7 +1173,10 @@ class EpisodePooled(RatioEstimator):
 
     Args:
         inner: the estimator whose weights are pooled.
-        strength: ``λ`` in ``(0, 1]``.
+        strength: ``λ`` in ``(0, 1]``, or ``"auto"``: the share of the inner weights' variance that
+            lies between episodes (an ANOVA ``R²``; near 1 when whole episodes are clean or noisy,
+            near 0 when the noise is spread inside them), so the data say how far to pool, no
+            corruption flag needed; logged as ``disc/episode_strength``.
         init_key: the union's episode-start field.
 
     Example:
@@ -1181,13 +1184,14 @@ class EpisodePooled(RatioEstimator):
         'mixture+episodes'
     """
 
-    def __init__(self, inner: RatioEstimator, strength: float = 1.0, init_key: str = "is_init") -> None:
+    def __init__(self, inner: RatioEstimator, strength: float | str = 1.0, init_key: str = "is_init") -> None:
         super().__init__()
         if not isinstance(inner, RatioEstimator):
             raise ValueError(f"EpisodePooled pools a RatioEstimator's weights, got {inner!r}")
-        if not 0.0 < strength <= 1.0:
-            raise ValueError(f"`strength` (pool_episodes) should be in (0, 1], got {strength}")
-        self.inner, self.strength, self.init_key = inner, float(strength), init_key
+        if strength != "auto" and not (isinstance(strength, (int, float)) and 0.0 < strength <= 1.0):
+            raise ValueError(f"`strength` (pool_episodes) should be in (0, 1] or 'auto', got {strength!r}")
+        self.inner, self.init_key = inner, init_key
+        self.strength: float | str = strength if strength == "auto" else float(strength)
         self.name = f"{inner.name}+episodes"
 
     def episodes(self, ctx: FitContext) -> Tensor:
@@ -1214,8 +1218,14 @@ class EpisodePooled(RatioEstimator):
         w = (log_w - top).exp()
         n_ep = int(ep.max()) + 1
         mean = torch.zeros(n_ep, dtype=w.dtype, device=w.device).index_add_(0, ep, w) / torch.bincount(ep, minlength=n_ep)
-        pooled = (1 - self.strength) * w + self.strength * mean[ep]
-        self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep)}
+        if self.strength == "auto":  # the share of the weights' variance that lies between episodes
+            grand = w.mean()
+            total = float(((w - grand) ** 2).mean())
+            lam = float(((mean[ep] - grand) ** 2).mean()) / total if total > 0 else 0.0
+        else:
+            lam = float(self.strength)
+        pooled = (1 - lam) * w + lam * mean[ep]
+        self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep), "disc/episode_strength": lam}
         self._fits += 1
         return (pooled.clamp_min(1e-30).log() + top).clamp(min=-30.0)
 
@@ -1334,14 +1344,14 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     if "*" in name:
         return ProductRatio(*(make_estimator(part, **kwargs) for part in name.split("*")))
     name, *opts = name.split("@")
-    pool: float | None = None
+    pool: float | str | None = None
     for o in opts:
         key, eq, value = o.partition("=")
         if not eq or not key:
             raise ValueError(f"estimator options are written key=value, got {o!r} in {name!r}")
         v = _option(value)
         if key == "pool_episodes":  # not the estimator's own option: EpisodePooled around it
-            pool = float(v)  # type: ignore[arg-type]
+            pool = v if v == "auto" else float(v)  # type: ignore[arg-type]
             continue
         kwargs[key] = (v,) if key == "hidden_sizes" and isinstance(v, int) else v  # one hidden layer
     if pool is not None:

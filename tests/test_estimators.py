@@ -539,7 +539,7 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
         assert cb.weights is not None
         means = torch.tensor([1.5] * 4 + [1.5] * 3 + [0.34] * 3)  # episode means, trusted and supplementary apart
         torch.testing.assert_close(cb.weights, (1 - strength) * w + strength * means)
-        assert est.diagnostics == {"disc/fixed": 1.0, "disc/pooled_episodes": 3.0}
+        assert est.diagnostics == {"disc/fixed": 1.0, "disc/pooled_episodes": 3.0, "disc/episode_strength": strength}
     assert est.state_dict()["inner"]["fits"] == 0  # FixedRatio does not count; the wrapper's own count does
     est2 = make_estimator("mixture@outlier=auto@pool_episodes=0.5")
     assert isinstance(est2, EpisodePooled) and est2.strength == 0.5 and est2.name == "mixture+episodes"
@@ -550,3 +550,25 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
     with pytest.raises(ValueError, match="needs each sample's episode start"):
         fit_weights({k: v for k, v in expert.items() if k != "is_init"}, no_starts, EpisodePooled(FixedRatio(w.log())),
                     target_embedding="identity")  # fmt: skip
+
+
+def test_episode_pooling_auto_pools_whole_episode_corruption_and_not_scattered_noise() -> None:
+    g = torch.Generator().manual_seed(0)
+    n_ep, length = 20, 10
+    starts = torch.arange(n_ep * length) % length == 0
+    expert = {"obs": torch.randn(length, 2, generator=g), "action": torch.zeros(length, 1), "is_init": starts[:length]}
+    supp = {"obs": torch.randn(n_ep * length, 2, generator=g), "action": torch.zeros(n_ep * length, 1), "is_init": starts}
+    # Whole episodes noisy (every other one), a few clean samples dropped by the inner estimator.
+    clean = (torch.arange(n_ep * length) // length) % 2 == 0
+    whole = torch.where(clean, torch.full((n_ep * length,), 1.5), torch.full((n_ep * length,), 0.005))
+    whole[torch.rand(n_ep * length, generator=g) < 0.1] = 0.005
+    # The same amount of noise scattered over every episode.
+    scattered = torch.where(torch.rand(n_ep * length, generator=g) < 0.5, 1.5, 0.005)
+    lam = {}
+    for name, w_s in (("whole", whole), ("scattered", scattered)):
+        est = EpisodePooled(FixedRatio(torch.cat([torch.ones(length), w_s]).log()), strength="auto")
+        fit_weights(expert, supp, est, target_embedding="identity", clip_max=None, normalize=False)
+        lam[name] = est.diagnostics["disc/episode_strength"]
+    # Measured: 0.74 (the clean episodes' dropped samples are within-episode variance) and 0.03.
+    assert lam["whole"] > 0.6 and lam["scattered"] < 0.15
+    assert make_estimator("mixture@pool_episodes=auto").strength == "auto"  # type: ignore[attr-defined]
