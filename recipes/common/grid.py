@@ -16,13 +16,14 @@ stopped and several grids may share one folder; a finished cell made with other 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
 import signal
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,23 +112,24 @@ def pending(cells: Sequence[Cell], out: Path, legacy: dict[str, Any] | None = No
     return todo
 
 
-class _terminate_raises:  # noqa: N801 (a context manager, used like a function)
+@contextlib.contextmanager
+def _terminate_raises() -> Iterator[None]:
     """SIGTERM raises ``SystemExit`` while a process pool runs, so the pool's ``__exit__`` stops its
     workers: the default action kills this process at once and leaves them running (orphans that
     go on writing into the same run's files as a rerun)."""
+    if threading.current_thread() is not threading.main_thread():  # signal handlers: main thread only
+        yield
+        return
 
-    def __enter__(self) -> None:
-        self.previous = None
-        if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
+    def stop(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)
 
-            def stop(signum: int, frame: Any) -> None:
-                raise SystemExit(128 + signum)
-
-            self.previous = signal.signal(signal.SIGTERM, stop)
-
-    def __exit__(self, *exc: object) -> None:
-        if self.previous is not None:
-            signal.signal(signal.SIGTERM, self.previous)
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        if previous is not None:  # None: a handler not installed from Python, which cannot be put back
+            signal.signal(signal.SIGTERM, previous)
 
 
 def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str | Path, *, jobs: int = 1,
