@@ -115,6 +115,19 @@ def fetch_batch(dataset: Dataset[Sample], indices: Tensor) -> Sample:
     return default_collate([dataset[int(i)] for i in indices])
 
 
+def read_field(dataset: Dataset[Sample], key: str, chunk: int = 4096) -> Tensor | None:
+    """``key`` of every sample of ``dataset`` in index order: one tensor op for tensor datasets,
+    batches of ``chunk`` otherwise; ``None`` when the samples have no such field."""
+    tensors = getattr(dataset, "tensors", None)
+    if tensors is not None:
+        return tensors.get(key)
+    n = len(dataset)  # type: ignore[arg-type]
+    if n == 0 or key not in fetch_batch(dataset, torch.arange(1)):
+        return None
+    return torch.cat([torch.as_tensor(fetch_batch(dataset, torch.arange(lo, min(n, lo + chunk)))[key])
+                      for lo in range(0, n, chunk)])  # fmt: skip
+
+
 class UnionDataset(Dataset[Sample]):
     """Expert samples first, then supplementary ones, each tagged ``index`` and ``is_expert``.
 

@@ -49,7 +49,7 @@ from typing import Any, cast
 import torch
 from torch import Tensor, nn
 
-from lightning_iswbc.data import UnionDataset, fetch_batch
+from lightning_iswbc.data import UnionDataset, fetch_batch, read_field
 from lightning_iswbc.discriminator import TargetEmbedding
 
 __all__ = [
@@ -1197,15 +1197,13 @@ class EpisodePooled(RatioEstimator):
     def episodes(self, ctx: FitContext) -> Tensor:
         """Each union sample's episode number ``[n]`` (0, 1, ...), from ``init_key`` and the union's parts."""
         key = self.init_key
-
-        def starts(b: dict[str, Any]) -> Tensor:
-            if key not in b:
-                raise ValueError(f"pooling weights over episodes needs each sample's episode start: a boolean field "
-                                 f"{key!r} in the union (true at an episode's first sample), but its batches have "
-                                 f"{sorted(b)}; add it to both data dicts before make_union, or drop pool_episodes")  # fmt: skip
-            return b[key].reshape(len(b[key]), -1)[:, 0].float().to(ctx.device)
-
-        first = ctx.over_union(starts, ctx.inference_batch_size, 1).reshape(-1).cpu() > 0.5
+        column = read_field(ctx.union, key, ctx.inference_batch_size)  # data: the same on every rank
+        if column is None:
+            keys = sorted(fetch_batch(ctx.union, torch.arange(1)))
+            raise ValueError(f"pooling weights over episodes needs each sample's episode start: a boolean field "
+                             f"{key!r} in the union (true at an episode's first sample), but its batches have "
+                             f"{keys}; add it to both data dicts before make_union, or drop pool_episodes")  # fmt: skip
+        first = column.reshape(len(column), -1)[:, 0].cpu().float() > 0.5
         is_e = ctx.union.is_expert.cpu()
         first[0] = True
         first[1:] |= is_e[1:] != is_e[:-1]  # the trusted and supplementary parts never share an episode

@@ -86,3 +86,17 @@ def test_a_large_union_indexes_its_sources_in_place(monkeypatch: pytest.MonkeyPa
     assert torch.equal(b["x"][0], s["x"][1])
     loader = torch.utils.data.DataLoader(u, batch_size=4, collate_fn=batch_collate)
     assert [bb["index"].tolist() for bb in loader] == [[0, 1, 2, 3], [4, 5, 6, 7]]
+
+
+def test_read_field_reads_every_sample_in_order_or_says_none(monkeypatch: pytest.MonkeyPatch) -> None:
+    import lightning_iswbc.data as data
+
+    e = {"x": torch.arange(6.0).reshape(3, 2), "y": torch.tensor([0, 1, 2])}
+    s = {"x": torch.arange(10.0, 20.0).reshape(5, 2), "y": torch.tensor([3, 4, 5, 6, 7])}
+    assert data.read_field(make_union(e, s), "y").tolist() == list(range(8))  # one tensor op
+    monkeypatch.setattr(data, "_CONCAT_BYTES", 0)  # a union indexed in place: read in batches
+    large = make_union(e, s)
+    assert data.read_field(large, "y", chunk=3).tolist() == list(range(8))
+    assert data.read_field(large, "missing") is None and data.read_field(make_union(e, s), "missing") is None
+    plain = DictDataset(torch.zeros(5, 2), torch.arange(5))
+    assert data.read_field(plain, "action", chunk=2).tolist() == [0, 1, 2, 3, 4]

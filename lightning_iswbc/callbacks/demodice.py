@@ -12,7 +12,7 @@ from torch.utils.data import Dataset
 from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
-from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch
+from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch, read_field
 from lightning_iswbc.discriminator import Discriminator, InSampleDiscriminator, TargetEmbedding, check_penalty
 from lightning_iswbc.functional.demodice import (
     demodice_advantage,
@@ -268,16 +268,9 @@ class DemoDICECallback(WeightingCallback):
         """(dataset, indices) of the initial states: the union and its ``init_key`` flags,
         read with one tensor op for tensor unions and in batches otherwise."""
         assert self.init_key is not None
-        tensors = getattr(self.union, "tensors", None)
-        if tensors is not None:
-            flags = tensors[self.init_key].bool().reshape(-1)
-        else:
-            n, chunk = len(self.union), self.inference_batch_size
-            flags = torch.cat([
-                torch.as_tensor(fetch_batch(self.union, torch.arange(lo, min(n, lo + chunk)))[self.init_key]).bool().reshape(-1)
-                for lo in range(0, n, chunk)
-            ])  # fmt: skip
-        idx = flags.nonzero().reshape(-1)
+        column = read_field(self.union, self.init_key, self.inference_batch_size)
+        assert column is not None, "checked at construction: every union sample has init_key"
+        idx = column.bool().reshape(-1).nonzero().reshape(-1)
         if len(idx) == 0:
             raise ValueError(
                 f"no union sample has {self.init_key!r} set, so DemoDICE has no initial states; flag the first "
