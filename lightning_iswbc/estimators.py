@@ -1299,11 +1299,21 @@ def _check_common(folds: int, steps: int, batch_size: int) -> None:
 
 ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 
-#: What ``DiscriminatorCallback(estimator="auto")`` fits for continuous targets. The best mixture
-#: measured (``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``) tied it on the MuJoCo table
-#: (76.7% against 76.6% normalised, the mean of the 8 noisy-expert and expert & random cells, 5 seeds),
-#: winning 3 cells and losing 3, so the conditional ratio stays (recipes/mujoco/README.md, "The
-#: mixture with a first-round floor on the whole table").
+#: What ``DiscriminatorCallback(estimator="auto")`` fits for continuous targets whose union marks
+#: episode starts (``is_init`` on its samples, as the MuJoCo recipe's data do): the action-noise
+#: mixture with the per-dimension outlier share chosen against its own noise, pooled over each
+#: episode by the share of its weights' variance that lies between episodes. Measured on the
+#: MuJoCo calibration table (8 noisy-expert and expert & random cells, 50 trusted transitions,
+#: 5 seeds) at 93.2% normalised with ``pool_episodes=1`` against the conditional ratio's 76.6%,
+#: the oracle's 90.0% and DemoDICE's 83.5%; at the paper's one-trajectory protocol Walker2d
+#: 3319 ± 102 against the conditional ratio's 1962 ± 765 (recipes/mujoco/README.md, "Episode
+#: pooling"). It is wrong for corruption whose actions depend on the state (a worse but
+#: deterministic policy): pass ``"conditional"`` there.
+EPISODIC_DEFAULT = "mixture@outlier=auto@pool_episodes=auto"
+#: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
+#: (The best mixture without pooling, ``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``,
+#: tied it on the MuJoCo table: 76.7% against 76.6% normalised, recipes/mujoco/README.md, "The
+#: mixture with a first-round floor on the whole table".)
 CONTINUOUS_DEFAULT = "conditional"
 #: What it fits for discrete targets (labels, discrete actions).
 DISCRETE_DEFAULT = "factorised"

@@ -316,6 +316,13 @@ def test_estimator_options_are_checked() -> None:
     assert DiscriminatorCallback(expert, union, schedule="joint").estimator == "paper"
     assert DiscriminatorCallback(expert, union, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
     assert DiscriminatorCallback(expert, union).estimator.name == "conditional"  # type: ignore[union-attr]
+    # Continuous targets whose samples mark episode starts: the episode-pooled mixture.
+    starts = {"is_init": torch.arange(len(expert["obs"])) % 4 == 0}
+    episodic = make_union({**expert, **starts}, {**supp, "is_init": torch.arange(len(supp["obs"])) % 4 == 0})
+    est = DiscriminatorCallback({**expert, **starts}, episodic).estimator
+    assert isinstance(est, EpisodePooled) and est.strength == "auto" and est.name == "mixture+episodes"
+    assert isinstance(est.inner, MixtureActionRatio) and est.inner.outlier == "auto"
+    assert DiscriminatorCallback({**expert, **starts}, episodic, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
     # A name with options, as a command line writes it.

@@ -13,7 +13,7 @@ from torch.utils.data import Dataset
 from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
-from lightning_iswbc.data import UnionDataset
+from lightning_iswbc.data import UnionDataset, fetch_batch
 from lightning_iswbc.discriminator import (
     Discriminator,
     InSampleDiscriminator,
@@ -24,6 +24,7 @@ from lightning_iswbc.discriminator import (
 from lightning_iswbc.estimators import (
     CONTINUOUS_DEFAULT,
     DISCRETE_DEFAULT,
+    EPISODIC_DEFAULT,
     FitContext,
     RatioEstimator,
     make_estimator,
@@ -45,10 +46,15 @@ class DiscriminatorCallback(WeightingCallback):
 
     Estimators (``estimator=``):
         - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
-          ``"onehot"``/``"random_projection"``), ``"conditional"`` for continuous ones
+          ``"onehot"``/``"random_projection"``); for continuous ones
+          ``"mixture@outlier=auto@pool_episodes=auto"`` when the union's samples mark episode
+          starts (``is_init``), ``"conditional"`` otherwise
           (:data:`~lightning_iswbc.estimators.DISCRETE_DEFAULT`,
-          :data:`~lightning_iswbc.estimators.CONTINUOUS_DEFAULT`), and ``"paper"`` when
-          ``schedule="joint"`` is asked for.
+          :data:`~lightning_iswbc.estimators.EPISODIC_DEFAULT`,
+          :data:`~lightning_iswbc.estimators.CONTINUOUS_DEFAULT`); and ``"paper"`` when
+          ``schedule="joint"`` is asked for. The episodic mixture assumes the corrupted actions
+          do not depend on the state (random or noisy actions); for the replay of a worse
+          policy pass ``"conditional"``.
         - ``"paper"``: the published in-sample discriminator, with every schedule and penalty
           below. It memorises a small trusted set (``disc/...`` diagnostics show it).
         - ``"crossfit"``, ``"conditional"``, ``"factorised"``, ``"mixture"``, or any
@@ -396,7 +402,8 @@ class DiscriminatorCallback(WeightingCallback):
         else:
             if estimator == "auto":
                 discrete = num_classes is not None or not isinstance(target_embedding, str) or target_embedding != "identity"
-                estimator = DISCRETE_DEFAULT if discrete else CONTINUOUS_DEFAULT
+                episodic = len(self.union) > 0 and "is_init" in fetch_batch(self.union, torch.arange(1))
+                estimator = DISCRETE_DEFAULT if discrete else EPISODIC_DEFAULT if episodic else CONTINUOUS_DEFAULT
             kwargs: dict[str, Any] = {}
             if tuple(hidden_sizes) != (256, 256):
                 kwargs["hidden_sizes"] = tuple(hidden_sizes)

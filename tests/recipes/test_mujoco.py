@@ -317,7 +317,7 @@ def test_default_estimator_takes_options_from_the_config(trajs):
     est = callbacks[0].estimator
     assert est.marginal_power == 0.5 and est.joint.steps == 3 and est.joint.hidden_sizes == (8,)
     _, _, (default,) = build(Config(method="iswbc_xfit"), d)
-    assert default.estimator.name == "conditional"
+    assert default.estimator.name == "mixture+episodes"  # its data mark episode starts (is_init)
 
 
 def test_policy_distribution_comes_from_the_config(trajs):
