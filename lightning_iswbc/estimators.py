@@ -1173,10 +1173,16 @@ class EpisodePooled(RatioEstimator):
 
     Args:
         inner: the estimator whose weights are pooled.
-        strength: ``λ`` in ``(0, 1]``, or ``"auto"``: the share of the inner weights' variance that
-            lies between episodes (an ANOVA ``R²``; near 1 when whole episodes are clean or noisy,
-            near 0 when the noise is spread inside them), so the data say how far to pool, no
-            corruption flag needed; logged as ``disc/episode_strength``.
+        strength: ``λ`` in ``(0, 1]``, or ``"auto"``: ``1 − 1/F``, with ``F`` the one-way ANOVA
+            statistic of the inner weights by episode (the spread of the episode means over the
+            spread that episodes of the same length drawn at random from the same weights would
+            show; ``1 − 1/F`` is the reliability of an episode mean), 0 when ``F ≤ 1``: near 1 as
+            soon as whole episodes differ, near 0 when the noise is spread inside them, no
+            corruption flag needed; logged as ``disc/episode_strength``. It also pools fully where
+            both kinds of corruption are present. ``"r2"``: the share of the weights' variance that
+            lies between episodes (ANOVA ``R²``), the rule ``"auto"`` had before 2026-12-17's
+            evening; it pools only 0.25 on Walker2d expert & random, whose short random
+            episodes hold little of the variance (recipes/mujoco/README.md, "Episode pooling").
         init_key: the union's episode-start field.
 
     Example:
@@ -1188,10 +1194,11 @@ class EpisodePooled(RatioEstimator):
         super().__init__()
         if not isinstance(inner, RatioEstimator):
             raise ValueError(f"EpisodePooled pools a RatioEstimator's weights, got {inner!r}")
-        if strength != "auto" and not (isinstance(strength, (int, float)) and 0.0 < strength <= 1.0):
-            raise ValueError(f"`strength` (pool_episodes) should be in (0, 1] or 'auto', got {strength!r}")
+        rules = ("auto", "r2")
+        if strength not in rules and not (isinstance(strength, (int, float)) and 0.0 < strength <= 1.0):
+            raise ValueError(f"`strength` (pool_episodes) should be in (0, 1], 'auto' or 'r2', got {strength!r}")
         self.inner, self.init_key = inner, init_key
-        self.strength: float | str = strength if strength == "auto" else float(strength)
+        self.strength: float | str = strength if strength in rules else float(strength)
         self.name = f"{inner.name}+episodes"
 
     def episodes(self, ctx: FitContext) -> Tensor:
@@ -1216,10 +1223,15 @@ class EpisodePooled(RatioEstimator):
         w = (log_w - top).exp()
         n_ep = int(ep.max()) + 1
         mean = torch.zeros(n_ep, dtype=w.dtype, device=w.device).index_add_(0, ep, w) / torch.bincount(ep, minlength=n_ep)
-        if self.strength == "auto":  # the share of the weights' variance that lies between episodes
+        if self.strength in ("auto", "r2"):
             grand = w.mean()
-            total = float(((w - grand) ** 2).mean())
-            lam = float(((mean[ep] - grand) ** 2).mean()) / total if total > 0 else 0.0
+            between, within = float(((mean[ep] - grand) ** 2).sum()), float(((w - mean[ep]) ** 2).sum())
+            if self.strength == "r2":  # the share of the weights' variance that lies between episodes
+                lam = between / (between + within) if between + within > 0 else 0.0
+            elif between > 0 and len(w) > n_ep > 1:  # 1 - 1/F: between- over within-episode mean squares
+                lam = max(0.0, 1.0 - (within / (len(w) - n_ep)) / (between / (n_ep - 1)))
+            else:
+                lam = 0.0
         else:
             lam = float(self.strength)
         pooled = (1 - lam) * w + lam * mean[ep]
@@ -1321,10 +1333,10 @@ DISCRETE_DEFAULT = "factorised"
 
 def _option(text: str) -> int | float | bool | str | tuple[int, ...]:
     """An option's value: ``true``/``false``, a word some option takes (``auto``, ``forward``,
-    ``weighted``), ``64x64`` (hidden sizes), an int or a float."""
+    ``weighted``, ``r2``), ``64x64`` (hidden sizes), an int or a float."""
     if text.lower() in ("true", "false"):
         return text.lower() == "true"
-    if text in ("auto", "forward", "weighted"):
+    if text in ("auto", "forward", "weighted", "r2"):
         return text
     try:
         if "x" in text:
@@ -1359,7 +1371,7 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
             raise ValueError(f"estimator options are written key=value, got {o!r} in {name!r}")
         v = _option(value)
         if key == "pool_episodes":  # not the estimator's own option: EpisodePooled around it
-            pool = v if v == "auto" else float(v)  # type: ignore[arg-type]
+            pool = v if v in ("auto", "r2") else float(v)  # type: ignore[arg-type]
             continue
         kwargs[key] = (v,) if key == "hidden_sizes" and isinstance(v, int) else v  # one hidden layer
     if pool is not None:

@@ -571,11 +571,18 @@ def test_episode_pooling_auto_pools_whole_episode_corruption_and_not_scattered_n
     whole[torch.rand(n_ep * length, generator=g) < 0.1] = 0.005
     # The same amount of noise scattered over every episode.
     scattered = torch.where(torch.rand(n_ep * length, generator=g) < 0.5, 1.5, 0.005)
-    lam = {}
-    for name, w_s in (("whole", whole), ("scattered", scattered)):
-        est = EpisodePooled(FixedRatio(torch.cat([torch.ones(length), w_s]).log()), strength="auto")
-        fit_weights(expert, supp, est, target_embedding="identity", clip_max=None, normalize=False)
-        lam[name] = est.diagnostics["disc/episode_strength"]
-    # Measured: 0.74 (the clean episodes' dropped samples are within-episode variance) and 0.03.
-    assert lam["whole"] > 0.6 and lam["scattered"] < 0.15
+    # Few noisy episodes among many clean ones: they hold little of the variance, but stand out.
+    few = torch.full((n_ep * length,), 1.5)
+    few[torch.rand(n_ep * length, generator=g) < 0.15] = 0.005
+    few[:length] = 0.005
+    lam: dict[tuple[str, str], float] = {}
+    for rule in ("auto", "r2"):
+        for name, w_s in (("whole", whole), ("scattered", scattered), ("few", few)):
+            est = EpisodePooled(FixedRatio(torch.cat([torch.ones(length), w_s]).log()), strength=rule)
+            fit_weights(expert, supp, est, target_embedding="identity", clip_max=None, normalize=False)
+            lam[rule, name] = est.diagnostics["disc/episode_strength"]
+    # Measured: 1 - 1/F 0.96, 0 and 0.76; R² 0.74, 0.03 and 0.31 (the one noisy episode's share of the variance).
+    assert lam["auto", "whole"] > 0.9 and lam["auto", "scattered"] == 0.0 and lam["auto", "few"] > 0.7
+    assert lam["r2", "whole"] > 0.6 and lam["r2", "scattered"] < 0.15 and lam["r2", "few"] < 0.35
     assert make_estimator("mixture@pool_episodes=auto").strength == "auto"  # type: ignore[attr-defined]
+    assert make_estimator("mixture@pool_episodes=r2").strength == "r2"  # type: ignore[attr-defined]
