@@ -8,7 +8,7 @@ folder already holds:
 
     MINARI_DATASETS_PATH=runs/mujoco_subsample1/minari \\
         python recipes/mujoco/results/pool/weights_by_step_2026-12-17.py Walker2d-v5 noisy_expert \\
-        paper,conditional,mixture@outlier=auto,mixture@outlier=auto@pool_episodes=auto 0 1
+        paper,conditional,mixture@outlier=auto,mixture@outlier=auto@pool_episodes=r2 0 1
 
 (the last two arguments: the seed and the trusted trajectory's subsampling).
 """
