@@ -1314,13 +1314,14 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: What ``DiscriminatorCallback(estimator="auto")`` fits for continuous targets whose union marks
 #: episode starts (``is_init`` on its samples, as the MuJoCo recipe's data do): the action-noise
 #: mixture with the per-dimension outlier share chosen against its own noise, pooled over each
-#: episode by the share of its weights' variance that lies between episodes. Measured on the
-#: MuJoCo calibration table (8 noisy-expert and expert & random cells, 50 trusted transitions,
-#: 5 seeds) at 93.2% normalised with ``pool_episodes=1`` against the conditional ratio's 76.6%,
-#: the oracle's 90.0% and DemoDICE's 83.5%; at the paper's one-trajectory protocol Walker2d
-#: 3319 ± 102 against the conditional ratio's 1962 ± 765 (recipes/mujoco/README.md, "Episode
-#: pooling"). It is wrong for corruption whose actions depend on the state (a worse but
-#: deterministic policy): pass ``"conditional"`` there.
+#: episode as far as the episode means stand out (``λ = 1 − 1/F``, :class:`EpisodePooled`). Measured
+#: on the MuJoCo calibration table (8 noisy-expert and expert & random cells, 50 trusted
+#: transitions, 5 seeds) at 93.2% normalised with ``pool_episodes=1`` (``"auto"`` gives 0.99–1.00
+#: there) against the conditional ratio's 76.6%, the oracle's 90.0% and DemoDICE's 83.5%; at the
+#: paper's one-trajectory protocol (3 seeds) Walker2d 3311 ± 171 against the conditional ratio's
+#: 1962 ± 765, but HalfCheetah 3826 ± 121 against its 4160 ± 80 (recipes/mujoco/README.md, "The
+#: default since 2026-12-17"). It is wrong for corruption whose actions depend on the state (a
+#: worse but deterministic policy): pass ``"conditional"`` there.
 EPISODIC_DEFAULT = "mixture@outlier=auto@pool_episodes=auto"
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
 #: (The best mixture without pooling, ``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``,
