@@ -1320,8 +1320,9 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: there) against the conditional ratio's 76.6%, the oracle's 90.0% and DemoDICE's 83.5%; at the
 #: paper's one-trajectory protocol (3 seeds) Walker2d 3311 ± 171 against the conditional ratio's
 #: 1962 ± 765, but HalfCheetah 3826 ± 121 against its 4160 ± 80 (recipes/mujoco/README.md, "The
-#: default since 2026-12-17"). It is wrong for corruption whose actions depend on the state (a
-#: worse but deterministic policy): pass ``"conditional"`` there.
+#: default since 2026-12-17"). Its noise model is wrong for corruption whose actions depend on the
+#: state; on HalfCheetah full replay (a SAC run's replay, 2 seeds) it still scored 4158 ± 32
+#: against the conditional ratio's −54. For a worse deterministic demonstrator try ``"conditional"``.
 EPISODIC_DEFAULT = "mixture@outlier=auto@pool_episodes=auto"
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
 #: (The best mixture without pooling, ``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``,

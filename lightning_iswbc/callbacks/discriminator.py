@@ -52,9 +52,10 @@ class DiscriminatorCallback(WeightingCallback):
           (:data:`~lightning_iswbc.estimators.DISCRETE_DEFAULT`,
           :data:`~lightning_iswbc.estimators.EPISODIC_DEFAULT`,
           :data:`~lightning_iswbc.estimators.CONTINUOUS_DEFAULT`); and ``"paper"`` when
-          ``schedule="joint"`` is asked for. The episodic mixture assumes the corrupted actions
-          do not depend on the state (random or noisy actions); for the replay of a worse
-          policy pass ``"conditional"``.
+          ``schedule="joint"`` is asked for. The episodic mixture models corrupted actions as
+          noise that does not depend on the state (random or noisy actions); it still won the one
+          replay of a learning agent measured (HalfCheetah full replay), but for a worse
+          deterministic demonstrator ``"conditional"`` is the estimator built for it.
         - ``"paper"``: the published in-sample discriminator, with every schedule and penalty
           below. It memorises a small trusted set (``disc/...`` diagnostics show it).
         - ``"crossfit"``, ``"conditional"``, ``"factorised"``, ``"mixture"``, or any
