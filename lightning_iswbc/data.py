@@ -115,15 +115,23 @@ def fetch_batch(dataset: Dataset[Sample], indices: Tensor) -> Sample:
     return default_collate([dataset[int(i)] for i in indices])
 
 
+def has_field(dataset: Dataset[Sample], key: str) -> bool:
+    """Whether the samples of ``dataset`` carry ``key`` (its tensors', or its first sample's)."""
+    tensors = getattr(dataset, "tensors", None)
+    if tensors is not None:
+        return key in tensors
+    return len(dataset) > 0 and key in fetch_batch(dataset, torch.arange(1))  # type: ignore[arg-type]
+
+
 def read_field(dataset: Dataset[Sample], key: str, chunk: int = 4096) -> Tensor | None:
     """``key`` of every sample of ``dataset`` in index order: one tensor op for tensor datasets,
     batches of ``chunk`` otherwise; ``None`` when the samples have no such field."""
     tensors = getattr(dataset, "tensors", None)
     if tensors is not None:
         return tensors.get(key)
-    n = len(dataset)  # type: ignore[arg-type]
-    if n == 0 or key not in fetch_batch(dataset, torch.arange(1)):
+    if not has_field(dataset, key):
         return None
+    n = len(dataset)  # type: ignore[arg-type]
     return torch.cat([torch.as_tensor(fetch_batch(dataset, torch.arange(lo, min(n, lo + chunk)))[key])
                       for lo in range(0, n, chunk)])  # fmt: skip
 

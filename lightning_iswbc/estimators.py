@@ -1190,15 +1190,19 @@ class EpisodePooled(RatioEstimator):
         'mixture+episodes'
     """
 
-    def __init__(self, inner: RatioEstimator, strength: float | str = 1.0, init_key: str = "is_init") -> None:
+    #: The ``strength`` words: rules that choose ``λ`` from the inner weights.
+    RULES = ("auto", "r2")
+    #: The default episode-start field (the MuJoCo recipe's and DemoDICE's).
+    INIT_KEY = "is_init"
+
+    def __init__(self, inner: RatioEstimator, strength: float | str = 1.0, init_key: str = INIT_KEY) -> None:
         super().__init__()
         if not isinstance(inner, RatioEstimator):
             raise ValueError(f"EpisodePooled pools a RatioEstimator's weights, got {inner!r}")
-        rules = ("auto", "r2")
-        if strength not in rules and not (isinstance(strength, (int, float)) and 0.0 < strength <= 1.0):
+        if strength not in self.RULES and not (isinstance(strength, (int, float)) and 0.0 < strength <= 1.0):
             raise ValueError(f"`strength` (pool_episodes) should be in (0, 1], 'auto' or 'r2', got {strength!r}")
         self.inner, self.init_key = inner, init_key
-        self.strength: float | str = strength if strength in rules else float(strength)
+        self.strength: float | str = strength if strength in self.RULES else float(strength)
         self.name = f"{inner.name}+episodes"
 
     def episodes(self, ctx: FitContext) -> Tensor:
@@ -1223,7 +1227,7 @@ class EpisodePooled(RatioEstimator):
         w = (log_w - top).exp()
         n_ep = int(ep.max()) + 1
         mean = torch.zeros(n_ep, dtype=w.dtype, device=w.device).index_add_(0, ep, w) / torch.bincount(ep, minlength=n_ep)
-        if self.strength in ("auto", "r2"):
+        if self.strength in self.RULES:
             grand = w.mean()
             between, within = float(((mean[ep] - grand) ** 2).sum()), float(((w - mean[ep]) ** 2).sum())
             if self.strength == "r2":  # the share of the weights' variance that lies between episodes
@@ -1373,7 +1377,7 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
             raise ValueError(f"estimator options are written key=value, got {o!r} in {name!r}")
         v = _option(value)
         if key == "pool_episodes":  # not the estimator's own option: EpisodePooled around it
-            pool = v if v in ("auto", "r2") else float(v)  # type: ignore[arg-type]
+            pool = v if v in EpisodePooled.RULES else float(v)  # type: ignore[arg-type]
             continue
         kwargs[key] = (v,) if key == "hidden_sizes" and isinstance(v, int) else v  # one hidden layer
     if pool is not None:

@@ -13,7 +13,7 @@ from torch.utils.data import Dataset
 from typing_extensions import override
 
 from lightning_iswbc.callbacks._base import WeightingCallback
-from lightning_iswbc.data import UnionDataset, fetch_batch
+from lightning_iswbc.data import UnionDataset, has_field
 from lightning_iswbc.discriminator import (
     Discriminator,
     InSampleDiscriminator,
@@ -25,6 +25,7 @@ from lightning_iswbc.estimators import (
     CONTINUOUS_DEFAULT,
     DISCRETE_DEFAULT,
     EPISODIC_DEFAULT,
+    EpisodePooled,
     FitContext,
     RatioEstimator,
     make_estimator,
@@ -403,7 +404,7 @@ class DiscriminatorCallback(WeightingCallback):
         else:
             if estimator == "auto":
                 discrete = num_classes is not None or not isinstance(target_embedding, str) or target_embedding != "identity"
-                episodic = len(self.union) > 0 and "is_init" in fetch_batch(self.union, torch.arange(1))
+                episodic = has_field(self.union, EpisodePooled.INIT_KEY)
                 estimator = DISCRETE_DEFAULT if discrete else EPISODIC_DEFAULT if episodic else CONTINUOUS_DEFAULT
             kwargs: dict[str, Any] = {}
             if tuple(hidden_sizes) != (256, 256):
