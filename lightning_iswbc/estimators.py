@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, cast
 
 import torch
@@ -201,6 +201,10 @@ class FitContext:
         over_union: ``over_union(fn, chunk, width)`` applies ``fn`` (``batch -> [B, width]``) to
             every union batch, sharded across ranks and all-gathered: ``[len(union), width]``.
         inference_batch_size: chunk size of the union-wide pass.
+        table_limit: the encoded ``x`` and ``y`` of the whole union are computed once per fit (one
+            pass of ``over_union``) and the fit's batches are read from that table when it holds at
+            most this many numbers (default 2²⁵, 128 MB in float32); larger unions are fetched and
+            encoded batch by batch. ``encode`` is taken as a function of each sample alone.
     """
 
     union: UnionDataset
@@ -215,6 +219,27 @@ class FitContext:
     all_reduce_grads: Callable[[Any], None]
     over_union: Callable[[Callable[[dict[str, Any]], Tensor], int, int], Tensor]
     inference_batch_size: int = 4096
+    table_limit: int = 2**25
+    _table: tuple[Tensor, Tensor] | None = field(default=None, init=False, repr=False, compare=False)
+    _table_checked: bool = field(default=False, init=False, repr=False, compare=False)
+
+    def table(self) -> tuple[Tensor, Tensor] | None:
+        """The union's encoded ``x`` ``[n, d]`` and raw ``y`` ``[n, ...]`` on the device, built on first
+        use; ``None`` when they would hold more than ``table_limit`` numbers."""
+        if not self._table_checked:
+            self._table_checked = True
+            x0, y0 = _xy(self, fetch_batch(self.union, torch.arange(1)))
+            dx, y_shape = x0.shape[1], y0.shape[1:]
+            dy = math.prod(y_shape)
+            if len(self.union) * (dx + dy) <= self.table_limit:
+                def row(b: dict[str, Any]) -> Tensor:
+                    x, y = _xy(self, b)
+                    return torch.cat([x, y.reshape(len(x), -1).float()], -1)
+
+                flat = self.over_union(row, self.inference_batch_size, dx + dy).to(self.device)
+                y = flat[:, dx:].reshape(len(flat), *y_shape)
+                self._table = (flat[:, :dx], y.round().to(y0.dtype) if not y0.is_floating_point() else y.to(y0.dtype))
+        return self._table
 
 
 class RatioEstimator(ABC):
@@ -259,7 +284,12 @@ def _xy(ctx: FitContext, b: dict[str, Any]) -> tuple[Tensor, Tensor]:
 
 def _batch(ctx: FitContext, idx: Tensor) -> tuple[Tensor, Tensor]:
     """Encoded ``x`` ``[M, B, d]`` and raw ``y`` ``[M, B, ...]`` at union indices ``idx`` ``[M, B]``."""
-    x, y = _xy(ctx, fetch_batch(ctx.union, idx.reshape(-1)))
+    table = ctx.table()
+    if table is not None:
+        flat = idx.reshape(-1).to(table[0].device)
+        x, y = table[0][flat], table[1][flat]
+    else:
+        x, y = _xy(ctx, fetch_batch(ctx.union, idx.reshape(-1)))
     return x.reshape(*idx.shape, -1), y.reshape(*idx.shape, *y.shape[1:])
 
 
@@ -277,7 +307,9 @@ class _FoldEnsemble:
             build = nets or (lambda m: EnsembleMLP(m, in_dim, hidden, out_dim))
             # An EnsembleMLP unless `nets` builds another module with a `members` count.
             self.net = cast(EnsembleMLP, build(groups * folds).to(ctx.device))
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        # The fused kernel: one op per step for all parameters (a third of a small ensemble's step on a CPU).
+        fused = ctx.device.type in ("cpu", "cuda")
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay, fused=fused)
         self.steps_done = 0
 
     def draw(self, weights: Sequence[Tensor], count: int, g: torch.Generator) -> Tensor:
@@ -978,11 +1010,14 @@ class MixtureActionRatio(RatioEstimator):
         for _ in range(steps):
             g = ens.generator(ens.steps_done)
             x, a = _batch(ctx, ens.draw([clean], self.batch_size, g))
-            loss = -self._gaussian(ens.net(x), a.float()).mean()
-            if noisy is not None:
+            if noisy is None:
+                loss = -self._gaussian(ens.net(x), a.float()).mean()
+            else:  # the gate's uniform draws go through the same forward pass
                 idx = ens.draw([ones], self.batch_size, g)
                 xu, _ = _batch(ctx, idx)
-                loss = loss + bce(ens.net(xu)[..., -1], noisy[idx].to(xu.device))
+                out = ens.net(torch.cat([x, xu], 1))
+                b = x.shape[1]
+                loss = -self._gaussian(out[:, :b], a.float()).mean() + bce(out[:, b:, -1], noisy[idx].to(xu.device))
             ens.step(loss)
 
     def _pass(self, ctx: FitContext, ens: _FoldEnsemble, width: int, d: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -1327,7 +1362,14 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: default since 2026-12-17"). Its noise model is wrong for corruption whose actions depend on the
 #: state; on HalfCheetah full replay (a SAC run's replay, 2 seeds) it still scored 4158 ± 32
 #: against the conditional ratio's −54. For a worse deterministic demonstrator try ``"conditional"``.
-EPISODIC_DEFAULT = "mixture@outlier=auto@pool_episodes=auto"
+#: Since 2026-12-17 evening its heads are smaller and fitted for fewer steps (64-64 instead of
+#: 256-256, 300 + 2 × 500 steps at batch 128 instead of 500 + 3 × 1 000 at 256): on six MuJoCo data
+#: sets the pooled weights correlate at 0.99 or more with those of the larger fit (mean change
+#: 1–5% of a weight; a corrupted transition's weight 2–7% of a clean one's instead of 1–2%) at
+#: about a fifteenth of its time, which the cost target (≤ 1.25× NBCU per step at 6 000 steps)
+#: needs. ``"mixture@outlier=auto@pool_episodes=auto"`` is the larger fit.
+EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
+                    "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2")
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
 #: (The best mixture without pooling, ``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``,
 #: tied it on the MuJoCo table: 76.7% against 76.6% normalised, recipes/mujoco/README.md, "The

@@ -47,9 +47,10 @@ class DiscriminatorCallback(WeightingCallback):
 
     Estimators (``estimator=``):
         - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
-          ``"onehot"``/``"random_projection"``); for continuous ones
-          ``"mixture@outlier=auto@pool_episodes=auto"`` when the union's samples mark episode
-          starts (``is_init``), ``"conditional"`` otherwise
+          ``"onehot"``/``"random_projection"``); for continuous ones the action-noise mixture
+          pooled over each episode (``"mixture@outlier=auto@pool_episodes=auto"`` with small,
+          quickly fitted heads) when the union's samples mark episode starts (``is_init``),
+          ``"conditional"`` otherwise
           (:data:`~lightning_iswbc.estimators.DISCRETE_DEFAULT`,
           :data:`~lightning_iswbc.estimators.EPISODIC_DEFAULT`,
           :data:`~lightning_iswbc.estimators.CONTINUOUS_DEFAULT`); and ``"paper"`` when

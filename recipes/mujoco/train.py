@@ -8,7 +8,7 @@ Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
   interpolate gradient penalty (the published MuJoCo protocol, ``estimator="paper"``);
 - ``iswbc_xfit``: the union with the callback's default estimator, fitted before training (this
   recipe's data mark episode starts, so for its continuous actions the action-noise mixture
-  pooled over each episode, ``mixture@outlier=auto@pool_episodes=auto``; ``--estimator`` picks
+  pooled over each episode, ``lightning_iswbc.estimators.EPISODIC_DEFAULT``; ``--estimator`` picks
   another, e.g. ``conditional``, the default before 2026-12-17);
 - ``oracle``: BC on the expert data plus the clean part of the supplementary data;
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
