@@ -1353,21 +1353,17 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: What ``DiscriminatorCallback(estimator="auto")`` fits for continuous targets whose union marks
 #: episode starts (``is_init`` on its samples, as the MuJoCo recipe's data do): the action-noise
 #: mixture with the per-dimension outlier share chosen against its own noise, pooled over each
-#: episode as far as the episode means stand out (``λ = 1 − 1/F``, :class:`EpisodePooled`). Measured
-#: on the MuJoCo calibration table (8 noisy-expert and expert & random cells, 50 trusted
-#: transitions, 5 seeds) at 93.2% normalised with ``pool_episodes=1`` (``"auto"`` gives 0.99–1.00
-#: there) against the conditional ratio's 76.6%, the oracle's 90.0% and DemoDICE's 83.5%; at the
-#: paper's one-trajectory protocol (3 seeds) Walker2d 3311 ± 171 against the conditional ratio's
-#: 1962 ± 765, but HalfCheetah 3826 ± 121 against its 4160 ± 80 (recipes/mujoco/README.md, "The
-#: default since 2026-12-17"). Its noise model is wrong for corruption whose actions depend on the
-#: state; on HalfCheetah full replay (a SAC run's replay, 2 seeds) it still scored 4158 ± 32
-#: against the conditional ratio's −54. For a worse deterministic demonstrator try ``"conditional"``.
-#: Since 2026-12-17 evening its heads are smaller and fitted for fewer steps (64-64 instead of
-#: 256-256, 300 + 2 × 500 steps at batch 128 instead of 500 + 3 × 1 000 at 256): on six MuJoCo data
-#: sets the pooled weights correlate at 0.99 or more with those of the larger fit (mean change
-#: 1–5% of a weight; a corrupted transition's weight 2–7% of a clean one's instead of 1–2%) at
-#: about a fifteenth of its time, which the cost target (≤ 1.25× NBCU per step at 6 000 steps)
-#: needs. ``"mixture@outlier=auto@pool_episodes=auto"`` is the larger fit.
+#: episode as far as the episode means stand out (``λ = 1 − 1/F``, :class:`EpisodePooled`), with
+#: small heads fitted quickly (64-64, 300 + 2 × 500 steps at batch 128; the estimator's own
+#: defaults, 256-256 and 500 + 3 × 1 000 at 256, are ``"mixture@outlier=auto@pool_episodes=auto"``).
+#: Measured on the MuJoCo calibration table (8 noisy-expert and expert & random cells, 50 trusted
+#: transitions, 5 seeds): 91.6% normalised against the oracle's 90.0%, DemoDICE's 83.5% and the
+#: conditional ratio's 76.6%, at 1.12× NBCU's wall time per step, fit included; the large heads
+#: scored 93.2% (as ``pool_episodes=1``) at 3.52×, their edge in the expert & random cells
+#: (recipes/mujoco/README.md, "The small-headed default on the whole calibration table"). Its
+#: noise model is wrong for corruption whose actions depend on the state; on HalfCheetah full
+#: replay (a SAC run's replay, 2 seeds, large heads) it still scored 4158 ± 32 against the
+#: conditional ratio's −54. For a worse deterministic demonstrator try ``"conditional"``.
 EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
                     "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2")
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
