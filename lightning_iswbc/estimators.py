@@ -1219,19 +1219,33 @@ class EpisodePooled(RatioEstimator):
             evening; it pools only 0.25 on Walker2d expert & random, whose short random
             episodes hold little of the variance (recipes/mujoco/README.md, "Episode pooling").
         init_key: the union's episode-start field.
+        statistic: what each transition is pooled towards: its episode's ``"mean"`` weight (the
+            default), or its ``"median"`` (``pool_stat=median``), which a few uniform actions the
+            inner estimator calls clean cannot lift and the holes at a clean episode's start cannot
+            sink (``λ`` is chosen from the means either way). On MuJoCo data with the default's
+            small heads it took a corrupted transition's weight from 2.6–5.5% of a clean one's to
+            0.0–0.7% (recipes/mujoco/README.md, "The small-headed default at the paper's protocol").
 
     Example:
         >>> make_estimator("mixture@pool_episodes=1").name
         'mixture+episodes'
+        >>> make_estimator("mixture@pool_episodes=1@pool_stat=median").statistic
+        'median'
     """
 
     #: The ``strength`` words: rules that choose ``λ`` from the inner weights.
     RULES = ("auto", "r2")
     #: The default episode-start field (the MuJoCo recipe's and DemoDICE's).
     INIT_KEY = "is_init"
+    #: What a transition can be pooled towards.
+    STATISTICS = ("mean", "median")
 
-    def __init__(self, inner: RatioEstimator, strength: float | str = 1.0, init_key: str = INIT_KEY) -> None:
+    def __init__(self, inner: RatioEstimator, strength: float | str = 1.0, init_key: str = INIT_KEY,
+                 statistic: str = "mean") -> None:  # fmt: skip
         super().__init__()
+        if statistic not in self.STATISTICS:
+            raise ValueError(f"`statistic` (pool_stat) should be one of {self.STATISTICS}, got {statistic!r}")
+        self.statistic = statistic
         if not isinstance(inner, RatioEstimator):
             raise ValueError(f"EpisodePooled pools a RatioEstimator's weights, got {inner!r}")
         if strength not in self.RULES and not (isinstance(strength, (int, float)) and 0.0 < strength <= 1.0):
@@ -1273,7 +1287,8 @@ class EpisodePooled(RatioEstimator):
                 lam = 0.0
         else:
             lam = float(self.strength)
-        pooled = (1 - lam) * w + lam * mean[ep]
+        centre = mean if self.statistic == "mean" else torch.stack([w[ep == k].median() for k in range(n_ep)])
+        pooled = (1 - lam) * w + lam * centre[ep]
         self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep), "disc/episode_strength": lam}
         self._fits += 1
         return (pooled.clamp_min(1e-30).log() + top).clamp(min=-30.0)
@@ -1377,10 +1392,10 @@ DISCRETE_DEFAULT = "factorised"
 
 def _option(text: str) -> int | float | bool | str | tuple[int, ...]:
     """An option's value: ``true``/``false``, a word some option takes (``auto``, ``forward``,
-    ``weighted``, ``r2``), ``64x64`` (hidden sizes), an int or a float."""
+    ``weighted``, ``r2``, ``mean``, ``median``), ``64x64`` (hidden sizes), an int or a float."""
     if text.lower() in ("true", "false"):
         return text.lower() == "true"
-    if text in ("auto", "forward", "weighted", "r2"):
+    if text in ("auto", "forward", "weighted", "r2", *EpisodePooled.STATISTICS):
         return text
     try:
         if "x" in text:
@@ -1409,6 +1424,7 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
         return ProductRatio(*(make_estimator(part, **kwargs) for part in name.split("*")))
     name, *opts = name.split("@")
     pool: float | str | None = None
+    pool_kwargs: dict[str, Any] = {}
     for o in opts:
         key, eq, value = o.partition("=")
         if not eq or not key:
@@ -1417,9 +1433,14 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
         if key == "pool_episodes":  # not the estimator's own option: EpisodePooled around it
             pool = v if v in EpisodePooled.RULES else float(v)  # type: ignore[arg-type]
             continue
+        if key == "pool_stat":
+            pool_kwargs["statistic"] = str(v)
+            continue
         kwargs[key] = (v,) if key == "hidden_sizes" and isinstance(v, int) else v  # one hidden layer
+    if pool_kwargs and pool is None:
+        raise ValueError(f"pool_stat is an option of the episode pooling: add pool_episodes=λ to {name!r}")
     if pool is not None:
-        return EpisodePooled(make_estimator(name, **kwargs), strength=pool)
+        return EpisodePooled(make_estimator(name, **kwargs), strength=pool, **pool_kwargs)
     if name == "crossfit":
         return CrossFitDiscriminator(**kwargs)
     if name == "conditional":

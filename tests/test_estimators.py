@@ -551,6 +551,17 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
         torch.testing.assert_close(cb.weights, (1 - strength) * w + strength * means)
         assert est.diagnostics == {"disc/fixed": 1.0, "disc/pooled_episodes": 3.0, "disc/episode_strength": strength}
     assert est.state_dict()["inner"]["fits"] == 0  # FixedRatio does not count; the wrapper's own count does
+    # Towards the episode median: one stray high weight does not lift a noisy episode, one hole does not sink a clean one.
+    med = EpisodePooled(FixedRatio(w.log()), statistic="median")
+    cb = fit_weights(expert, supp, med, target_embedding="identity", clip_max=None, normalize=False)
+    assert cb.weights is not None
+    torch.testing.assert_close(cb.weights, torch.tensor([1.0] * 4 + [2.0] * 3 + [0.01] * 3))
+    est_m = make_estimator("mixture@pool_episodes=1@pool_stat=median")
+    assert isinstance(est_m, EpisodePooled) and est_m.statistic == "median"
+    with pytest.raises(ValueError, match="should be one of \\('mean', 'median'\\)"):
+        EpisodePooled(FixedRatio(w.log()), statistic="mode")
+    with pytest.raises(ValueError, match="add pool_episodes=λ"):
+        make_estimator("mixture@pool_stat=median")
     est2 = make_estimator("mixture@outlier=auto@pool_episodes=0.5")
     assert isinstance(est2, EpisodePooled) and est2.strength == 0.5 and est2.name == "mixture+episodes"
     assert isinstance(est2.inner, MixtureActionRatio) and est2.inner.outlier == "auto"
