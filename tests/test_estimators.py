@@ -600,3 +600,15 @@ def test_episode_pooling_auto_pools_whole_episode_corruption_and_not_scattered_n
     assert lam["r2", "whole"] > 0.6 and lam["r2", "scattered"] < 0.15 and lam["r2", "few"] < 0.35
     assert make_estimator("mixture@pool_episodes=auto").strength == "auto"  # type: ignore[attr-defined]
     assert make_estimator("mixture@pool_episodes=r2").strength == "r2"  # type: ignore[attr-defined]
+
+
+def test_fits_read_the_same_batches_with_and_without_the_union_table(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Small unions are encoded once into a table; larger ones are fetched batch by batch. Same weights.
+    expert, supp, bad = action_noise_problem(n_e=20, n_s=200, seed=3)
+    est = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+    with_table = fit_weights(expert, supp, est, bad=bad, target_embedding="identity").weights
+    monkeypatch.setattr(FitContext, "table", lambda self: None)
+    est = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16, hidden_sizes=(8,))
+    streamed = fit_weights(expert, supp, est, bad=bad, target_embedding="identity").weights
+    assert with_table is not None and streamed is not None
+    torch.testing.assert_close(with_table, streamed)
