@@ -1287,11 +1287,20 @@ class EpisodePooled(RatioEstimator):
                 lam = 0.0
         else:
             lam = float(self.strength)
-        centre = mean if self.statistic == "mean" else torch.stack([w[ep == k].median() for k in range(n_ep)])
+        centre = mean if self.statistic == "mean" else self._episode_medians(w, ep, n_ep)
         pooled = (1 - lam) * w + lam * centre[ep]
         self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep), "disc/episode_strength": lam}
         self._fits += 1
         return (pooled.clamp_min(1e-30).log() + top).clamp(min=-30.0)
+
+    @staticmethod
+    def _episode_medians(w: Tensor, ep: Tensor, n_ep: int) -> Tensor:
+        """Each episode's (lower) median weight, as ``torch.median`` gives it, in one sort instead of
+        a pass over the union per episode."""
+        order = torch.argsort(w, stable=True)
+        order = order[torch.argsort(ep[order], stable=True)]  # by episode, by weight within it
+        counts = torch.bincount(ep, minlength=n_ep)
+        return w[order[torch.cumsum(counts, 0) - counts + (counts - 1) // 2]]
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "inner": self.inner.state_dict()}
