@@ -1220,11 +1220,12 @@ class EpisodePooled(RatioEstimator):
             episodes hold little of the variance (recipes/mujoco/README.md, "Episode pooling").
         init_key: the union's episode-start field.
         statistic: what each transition is pooled towards: its episode's ``"mean"`` weight (the
-            default), or its ``"median"`` (``pool_stat=median``), which a few uniform actions the
-            inner estimator calls clean cannot lift and the holes at a clean episode's start cannot
-            sink (``λ`` is chosen from the means either way). On MuJoCo data with the default's
-            small heads it took a corrupted transition's weight from 2.6–5.5% of a clean one's to
-            0.0–0.7% (recipes/mujoco/README.md, "The small-headed default at the paper's protocol").
+            class's default), or its ``"median"`` (``pool_stat=median``; :data:`EPISODIC_DEFAULT`'s),
+            which a few uniform actions the inner estimator calls clean cannot lift and the holes
+            at a clean episode's start cannot sink (``λ`` is chosen from the means either way).
+            On MuJoCo data with the default's small heads it took a corrupted transition's weight
+            from 2.6–5.5% of a clean one's to 0.0–0.7% (recipes/mujoco/README.md, "The
+            small-headed default at the paper's protocol").
 
     Example:
         >>> make_estimator("mixture@pool_episodes=1").name
@@ -1377,19 +1378,22 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: What ``DiscriminatorCallback(estimator="auto")`` fits for continuous targets whose union marks
 #: episode starts (``is_init`` on its samples, as the MuJoCo recipe's data do): the action-noise
 #: mixture with the per-dimension outlier share chosen against its own noise, pooled over each
-#: episode as far as the episode means stand out (``λ = 1 − 1/F``, :class:`EpisodePooled`), with
-#: small heads fitted quickly (64-64, 300 + 2 × 500 steps at batch 128; the estimator's own
-#: defaults, 256-256 and 500 + 3 × 1 000 at 256, are ``"mixture@outlier=auto@pool_episodes=auto"``).
-#: Measured on the MuJoCo calibration table (8 noisy-expert and expert & random cells, 50 trusted
-#: transitions, 5 seeds): 91.6% normalised against the oracle's 90.0%, DemoDICE's 83.5% and the
-#: conditional ratio's 76.6%, at 1.12× NBCU's wall time per step, fit included; the large heads
-#: scored 93.2% (as ``pool_episodes=1``) at 3.52×, their edge in the expert & random cells
-#: (recipes/mujoco/README.md, "The small-headed default on the whole calibration table"). Its
-#: noise model is wrong for corruption whose actions depend on the state; on HalfCheetah full
-#: replay (a SAC run's replay, 2 seeds, large heads) it still scored 4158 ± 32 against the
-#: conditional ratio's −54. For a worse deterministic demonstrator try ``"conditional"``.
+#: episode as far as the episode weights stand out (``λ = 1 − 1/F``, :class:`EpisodePooled`),
+#: towards each episode's **median** weight (``pool_stat=median``), with small heads fitted quickly
+#: (64-64, 300 + 2 × 500 steps at batch 128; the estimator's own defaults, 256-256 and 500 + 3 ×
+#: 1 000 at 256, are ``"mixture@outlier=auto@pool_episodes=auto"``). Measured on the MuJoCo
+#: calibration table (8 noisy-expert and expert & random cells, 50 trusted transitions, 5 seeds):
+#: 93.3% normalised against the oracle's 90.0%, DemoDICE's 83.5% and the conditional ratio's 76.6%
+#: (91.6% with mean pooling, 93.2% with the large heads at 3.52× the cost), at 1.12× NBCU's wall
+#: time per step, fit included; at the paper's one-trajectory protocol (3 seeds) Walker2d 3139 ±
+#: 252 where mean pooling collapsed one seed (2436 ± 848). It loses to mean pooling on
+#: HalfCheetah noisy expert (−220 paired) (recipes/mujoco/README.md, "Median pooling becomes the
+#: default"). Its noise model is wrong for corruption whose actions depend on the state; on
+#: HalfCheetah full replay (a SAC run's replay, 2 seeds, large heads, mean pooling) it still
+#: scored 4158 ± 32 against the conditional ratio's −54. For a worse deterministic demonstrator
+#: try ``"conditional"``.
 EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
-                    "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2")
+                    "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2@pool_stat=median")
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
 #: (The best mixture without pooling, ``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``,
 #: tied it on the MuJoCo table: 76.7% against 76.6% normalised, recipes/mujoco/README.md, "The

@@ -324,6 +324,7 @@ def test_estimator_options_are_checked() -> None:
     assert isinstance(est.inner, MixtureActionRatio) and est.inner.outlier == "auto"
     # The small, quick heads of the default (the cost target), not the estimator's own defaults.
     assert (est.inner.hidden_sizes, est.inner.steps, est.inner.refine_steps, est.inner.rounds) == ((64, 64), 300, 500, 2)
+    assert est.statistic == "median"  # pooled towards each episode's median weight
     assert DiscriminatorCallback({**expert, **starts}, episodic, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
