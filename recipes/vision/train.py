@@ -87,6 +87,10 @@ class TrainConfig:
         match_steps: train BC for as many SGD steps as NBCU / ISW-BC take (its epochs scaled
             by union batches / trusted batches). The paper counts epochs, so BC on a small
             trusted set takes several times fewer steps; this isolates that effect.
+        estimator: ``iswbc_xfit`` only: the ratio estimator, as ``make_estimator`` reads it
+            (``"auto"``: the callback's default, for labels the factorised ratio with the
+            label-noise channel; ``"crossfit"`` or ``"factorised@marginal_power=1"`` also weigh
+            the inputs' distribution, for a trusted set whose images differ in style).
         accelerator: Lightning accelerator (``"auto"``: a GPU when there is one).
         progress: Lightning's progress bar.
     """
@@ -111,6 +115,7 @@ class TrainConfig:
     disc_input: str = "features"
     refresh_every: int = 10
     match_steps: bool = False
+    estimator: str = "auto"
     accelerator: str = "auto"
     progress: bool = False
 
@@ -181,7 +186,8 @@ def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_class
     steps = cfg.disc_epochs * math.ceil(len(union) / cfg.batch_size)
     if method == "iswbc_xfit":  # the callback's default estimator (cross-fitted factorised heads) on the features
         return DiscriminatorCallback(expert, union, input_key="features", target_key="label", target_embedding="onehot",
-                                     num_classes=num_classes, clip_max=cfg.clip_max, seed=seed)  # fmt: skip
+                                     num_classes=num_classes, clip_max=cfg.clip_max, seed=seed,
+                                     estimator=cfg.estimator)  # fmt: skip
     if method == "iswbc":
         if cfg.disc_input not in ("features", "classifier"):
             raise ValueError(f"`disc_input` should be 'features' or 'classifier', got {cfg.disc_input!r}")
