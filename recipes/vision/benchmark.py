@@ -156,7 +156,7 @@ def write_report(cfg: Config, name: str, targets: list[str], domains: list[str],
     text += [f"Test accuracy (%) on the trusted domain's test split, mean ± std over seeds "
              f"({cfg.train.epochs} classifier / {cfg.train.disc_epochs} discriminator epochs, backbone "
              f"{cfg.backbone.name} {'pretrained' if cfg.backbone.pretrained else 'random init'} at "
-             f"{cfg.backbone.image_size}px).", "", accuracy_table(rows, targets, methods), ""]
+             f"{cfg.backbone.image_size}px).", "", accuracy_table(rows, targets, methods, estimator=cfg.train.estimator), ""]
     text += ["The paper's Table 4 (DomainNet, for comparison):", "", paper_table(), ""]
     hist: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     per_seed: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}

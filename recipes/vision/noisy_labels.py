@@ -37,7 +37,7 @@ from recipes.common.suspects import write_suspects
 from recipes.vision.benchmark import STANDIN_BACKBONE, STANDIN_TRAIN
 from recipes.vision.data import ImageSet, digits_domains, hf_image_dataset, image_folder
 from recipes.vision.features import BackboneSpec, extract_features
-from recipes.vision.report import METHOD_NAMES, plot_weight_histograms
+from recipes.vision.report import method_names, plot_weight_histograms
 from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
 
 
@@ -170,8 +170,9 @@ def write_report(cfg: Config, name: str, images: ImageSet, is_trusted: np.ndarra
     columns = [Stat("test accuracy", "accuracy", digits=2, scale=100, count=True),
                Stat("w clean", "weights_mean_clean", mean=".3g"), Stat("w noisy", "weights_mean_corrupted", mean=".3g"),
                Stat("AUC clean vs noisy", "weights_auc_clean_vs_corrupted", mean=".3g")]  # fmt: skip
-    table = summary([{**r, "method": METHOD_NAMES[r["method"]]} for r in rows], by=("method",), columns=columns,
-                    order=lambda k: [METHOD_NAMES[m] for m in METHODS].index(k[0]))  # fmt: skip
+    names = method_names(cfg.train.estimator)
+    table = summary([{**r, "method": names[r["method"]]} for r in rows], by=("method",), columns=columns,
+                    order=lambda k: [names[m] for m in METHODS].index(k[0]))  # fmt: skip
     text = [f"# Noisy labels on `{name}`", "",
             f"{int(is_trusted.sum())} trusted, {int(supp.sum())} supplementary (noise rate {cfg.noise_rate}), "
             f"test accuracy (%) mean ± std over seeds; weight columns: mean weight on clean / noisy supplementary "

@@ -22,15 +22,23 @@ quickdraw, real, sketch) and the average; its ± values are all <= 0.09."""
 METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc": "ISW-BC", "iswbc_xfit": "ISW-BC, default estimator"}
 
 
-def accuracy_table(rows: list[dict], columns: Sequence[str], methods: Sequence[str], column_key: str = "trusted") -> str:
-    """Methods × columns of test accuracy (%), mean ± std over seeds, and the average of the means."""
+def method_names(estimator: str = "auto") -> dict[str, str]:
+    """Row names of the methods; ``iswbc_xfit``'s says which estimator when it is not the default."""
+    return {**METHOD_NAMES, **({"iswbc_xfit": f"ISW-BC, estimator `{estimator}`"} if estimator != "auto" else {})}
+
+
+def accuracy_table(rows: list[dict], columns: Sequence[str], methods: Sequence[str], column_key: str = "trusted",
+                   estimator: str = "auto") -> str:  # fmt: skip
+    """Methods × columns of test accuracy (%), mean ± std over seeds, and the average of the means;
+    ``iswbc_xfit``'s row is named after ``estimator`` when it is not the default."""
+    names = method_names(estimator)
 
     def avg(key: tuple, cells: dict) -> str:
         means = [100 * np.mean([float(r["accuracy"]) for r in cells[c]]) for c in columns if cells[c]]
         return f"{np.mean(means):.2f}" if len(means) == len(columns) else "–"
 
-    named = [{**r, "method": METHOD_NAMES.get(r["method"], r["method"])} for r in rows if r["method"] in methods]
-    order = [METHOD_NAMES.get(m, m) for m in methods]
+    named = [{**r, "method": names.get(r["method"], r["method"])} for r in rows if r["method"] in methods]
+    order = [names.get(m, m) for m in methods]
     return pivot(named, by=("method",), across=column_key, stat=Stat("accuracy", "accuracy", digits=2, scale=100, count=True),
                  columns=columns, extra=[("Avg", avg)], order=lambda k: order.index(k[0]))  # fmt: skip
 

@@ -19,6 +19,7 @@ pytest.importorskip("sklearn")
 from PIL import Image  # noqa: E402
 from recipe_checks import LOGGERS, assert_logged, assert_round_trip, needs  # noqa: E402
 
+from lightning_iswbc import make_union  # noqa: E402
 from recipes.vision import features as features_mod  # noqa: E402
 from recipes.vision.data import (  # noqa: E402
     PAPER_CLASSES,
@@ -204,6 +205,21 @@ def test_run_method_learns_and_weights_the_union(method: str) -> None:
     assert again.accuracy == r.accuracy  # deterministic in the seed
     with pytest.raises(ValueError, match="`method` should be one of"):
         run_method("demodice", expert, supp, test, 3, cfg, seed=0)
+
+
+def test_iswbc_xfit_takes_the_named_estimator_and_its_row_says_so() -> None:
+    from recipes.vision.report import accuracy_table
+    from recipes.vision.train import _weighting_callback
+
+    expert, supp = _blobs(40, 0.0, 0), _blobs(80, 3.0, 1)
+    union = make_union(expert, supp)
+    default = _weighting_callback("iswbc_xfit", expert, union, 3, TrainConfig(), seed=0)
+    assert default.estimator.name == "factorised"  # the callback's default for labels
+    named = _weighting_callback("iswbc_xfit", expert, union, 3, TrainConfig(estimator="crossfit"), seed=0)
+    assert named.estimator.name == "crossfit"
+    rows = [{"method": "iswbc_xfit", "trusted": "a", "accuracy": 0.5}]
+    assert "ISW-BC, estimator `crossfit`" in accuracy_table(rows, ["a"], ["iswbc_xfit"], estimator="crossfit")
+    assert "ISW-BC, default estimator" in accuracy_table(rows, ["a"], ["iswbc_xfit"])
 
 
 def test_classifier_input_discriminator_finds_flipped_labels() -> None:
