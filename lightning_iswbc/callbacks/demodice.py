@@ -198,9 +198,9 @@ class DemoDICECallback(WeightingCallback):
         expert = self._draw(self.expert, n, self._step_generator(0, cost.num_steps))
         g = self._step_generator(3, cost.num_steps)
         s, s_next = self._encode(pl_module, batch[self.input_key]), self._encode(pl_module, batch[self.next_input_key])
+        s_expert = self._encode(pl_module, expert[self.input_key])  # once for the cost step and ν's penalty
         # The cost step; the union batch's pre-update logits are the reward.
-        reward = demodice_reward(cost.step(self._encode(pl_module, expert[self.input_key]), expert[self.target_key],
-                                           s, batch[self.target_key]))  # fmt: skip
+        reward = demodice_reward(cost.step(s_expert, expert[self.target_key], s, batch[self.target_key]))
         s0 = self._encode(pl_module, self._draw_initial_states(n, g))
         with torch.enable_grad():
             values = self._nu(torch.cat([s, s_next, s0]))
@@ -209,7 +209,7 @@ class DemoDICECallback(WeightingCallback):
             loss = demodice_nu_loss(adv, v0, self.alpha, self.gamma)
             total = loss
             if self.nu_gp_coef > 0:
-                total = total + self.nu_gp_coef * self._nu_penalty(self._encode(pl_module, expert[self.input_key]), s, g)
+                total = total + self.nu_gp_coef * self._nu_penalty(s_expert, s, g)
             opt.zero_grad(set_to_none=True)
             total.backward()
         if not torch.isfinite(total):
@@ -232,8 +232,8 @@ class DemoDICECallback(WeightingCallback):
         assert cost is not None
 
         def adv_of(b: dict[str, Any]) -> Tensor:
-            r = demodice_reward(cost.logits(self._encode(pl_module, b[self.input_key]), b[self.target_key]))
             s, s_next = self._encode(pl_module, b[self.input_key]), self._encode(pl_module, b[self.next_input_key])
+            r = demodice_reward(cost.logits(s, b[self.target_key]))
             values = self._nu(torch.cat([s, s_next]))
             return demodice_advantage(r, values[: len(s)], values[len(s) :], self._done(b), self.gamma)
 
