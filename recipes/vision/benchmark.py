@@ -9,7 +9,8 @@ per domain with a fixed seed, 100 epochs for discriminator and classifier. Witho
 same path runs on the **stand-in** (digits in six styles, a randomly initialised ResNet-18,
 a CPU-sized budget), and says so. Writes into ``--out``: ``results.csv`` (one row per run;
 ``runs/*.json`` one per finished run, so a rerun resumes; one made with other settings stops
-it), ``results.md``, ``weight_histograms.png``, ``weights/<trusted>_seed<k>.npz``, ``config.yaml``
+it), ``results.md``, ``weight_histograms.png`` (ISW-BC's; ``weight_histograms_<method>.png`` for the other weighting
+methods), ``weights/<trusted>_seed<k>[_<method>].npz``, ``config.yaml``
 (rerun with ``--config``) and ``logs/`` (``--logger``); features are cached in ``--cache-dir``.
 ``--help`` lists every flag.
 """
@@ -29,7 +30,7 @@ from recipes.common.progress import quiet_lightning
 from recipes.common.results import write_csv, write_markdown
 from recipes.vision.data import DOMAINNET_DOMAINS, PAPER_CLASSES, digits_domains, domainnet, is_domainnet, split_by_group
 from recipes.vision.features import BackboneSpec, extract_features
-from recipes.vision.report import accuracy_table, mean_weight_table, paper_table, plot_weight_histograms
+from recipes.vision.report import accuracy_table, mean_weight_table, method_names, paper_table, plot_weight_histograms
 from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
 
 STANDIN_BANNER = ("*** STAND-IN: no DomainNet under --data-root, running on scikit-learn digits drawn in six styles "
@@ -158,20 +159,23 @@ def write_report(cfg: Config, name: str, targets: list[str], domains: list[str],
              f"{cfg.backbone.name} {'pretrained' if cfg.backbone.pretrained else 'random init'} at "
              f"{cfg.backbone.image_size}px).", "", accuracy_table(rows, targets, methods, estimator=cfg.train.estimator), ""]
     text += ["The paper's Table 4 (DomainNet, for comparison):", "", paper_table(), ""]
-    hist: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    per_seed: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for trusted in targets:
-        for seed in cfg.seeds:
-            f = cfg.out / "weights" / f"{trusted}_seed{seed}.npz"
-            if f.is_file():
-                z = np.load(f)
-                per_seed.setdefault(trusted, []).append((z["weights"], z["sources"]))
-                hist.setdefault(trusted, (z["weights"], z["sources"]))
-    if per_seed:
-        text += ["Mean ISW-BC weight per source domain (rows: trusted domain; which domains does the "
-                 "discriminator trust?):", "", mean_weight_table(per_seed, ["trusted", *domains]), ""]
-        plot_weight_histograms(hist, cfg.out / "weight_histograms.png",
-                               f"ISW-BC weights per source domain ({name}, seed {cfg.seeds[0]})")
+    names = method_names(cfg.train.estimator)
+    for method in methods:  # a weight table per weighting method whose runs saved their weights
+        suffix = "" if method == "iswbc" else f"_{method}"
+        hist: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        per_seed: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for trusted in targets:
+            for seed in cfg.seeds:
+                f = cfg.out / "weights" / f"{trusted}_seed{seed}{suffix}.npz"
+                if f.is_file():
+                    z = np.load(f)
+                    per_seed.setdefault(trusted, []).append((z["weights"], z["sources"]))
+                    hist.setdefault(trusted, (z["weights"], z["sources"]))
+        if per_seed:
+            text += [f"Mean weight per source domain, {names[method]} (rows: trusted domain; which domains does "
+                     "it trust?):", "", mean_weight_table(per_seed, ["trusted", *domains]), ""]  # fmt: skip
+            plot_weight_histograms(hist, cfg.out / f"weight_histograms{suffix}.png",
+                                   f"{names[method]} weights per source domain ({name}, seed {cfg.seeds[0]})")
     md = "\n".join(text)
     write_markdown(cfg.out / "results.md", md)
     return md

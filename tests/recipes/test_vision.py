@@ -260,7 +260,7 @@ def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path, capsys: pytes
     assert all(0.0 <= float(r["accuracy"]) <= 1.0 for r in rows)
     md = (out / "results.md").read_text()
     assert "NOT DomainNet" in md and "ISW-BC" in md and "90.86" in md  # ours beside the paper's Table 4
-    assert "Mean ISW-BC weight per source domain" in md
+    assert "Mean weight per source domain, ISW-BC (rows" in md
     assert (out / "weight_histograms.png").stat().st_size > 1000
     assert len(list((out / "feature_cache").glob("*.pt"))) == 1
     from recipes.vision.benchmark import main, parse_args
@@ -270,6 +270,22 @@ def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path, capsys: pytes
     assert_logged(out / "logs", "csv", "vision", ["plain_bc_s0"], ["test/accuracy"])
     assert_logged(out / "logs", "csv", "vision", ["inverted_iswbc_s0"], ["test/accuracy", "weights/ess"])
     assert len(list(csv.DictReader((out / "results.csv").open()))) == len(rows)
+
+
+def test_benchmark_report_has_a_weight_table_per_weighting_method(tmp_path: Path) -> None:
+    from recipes.vision.benchmark import Config, write_report
+
+    cfg = Config(data_root=None, out=tmp_path, seeds=(0,), train=TrainConfig(estimator="crossfit"))
+    (tmp_path / "weights").mkdir()
+    sources = np.array(["trusted"] * 4 + ["inverted"] * 4)
+    for suffix, w in (("", [6.0] * 4 + [0.01] * 4), ("_iswbc_xfit", [1.5] * 4 + [0.5] * 4)):
+        np.savez(tmp_path / "weights" / f"plain_seed0{suffix}.npz", weights=np.array(w), sources=sources)
+    rows = [{"trusted": "plain", "method": m, "seed": 0, "accuracy": 0.5} for m in ("iswbc", "iswbc_xfit")]
+    md = write_report(cfg, "standin-digits", ["plain"], ["plain", "inverted"], rows)
+    xfit = md.split("ISW-BC, estimator `crossfit` (rows")[1]
+    assert "Mean weight per source domain, ISW-BC (rows" in md and "| plain | 6 | – | 0.01 |" in md
+    assert "| plain | 1.5 | – | 0.5 |" in xfit  # the second method's weights, under its own name
+    assert (tmp_path / "weight_histograms.png").is_file() and (tmp_path / "weight_histograms_iswbc_xfit.png").is_file()
 
 
 def test_benchmark_reads_a_domainnet_tree(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
