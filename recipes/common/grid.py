@@ -90,8 +90,8 @@ def _call(fn: Callable[..., Any], *args: Any) -> tuple[bool, Any]:
 def pending(cells: Sequence[Cell], out: Path, legacy: dict[str, Any] | None = None) -> list[Cell]:
     """The cells without a result; raises :class:`MixedGridError` if a finished one differs.
 
-    A setting a finished run does not record is not compared (so adding a field whose default
-    keeps the old behaviour does not stop old grids), unless ``legacy`` says what runs made
+    A setting a finished run does not record is not compared, at any depth of nested settings (so
+    adding a field whose default keeps the old behaviour does not stop old grids), unless ``legacy`` says what runs made
     before it had: ``{"refine": "weighted"}`` when a new field's default changed the behaviour."""
     todo = []
     legacy = _jsonable(legacy or {})
@@ -104,12 +104,20 @@ def pending(cells: Sequence[Cell], out: Path, legacy: dict[str, Any] | None = No
         done = saved.get("settings", saved.get("config", {}))  # "config": the MuJoCo grid's files before this runner
         done = {**legacy, **done}
         want = _jsonable(c.settings)
-        diff = [k for k, v in want.items() if k in done and done[k] != v]
+        diff = [k for k, v in want.items() if k in done and _differs(done[k], v)]
         if diff:
             raise MixedGridError(f"{path} was run with other settings ({', '.join(f'{k}={done[k]!r}' for k in diff)}) "
                                  f"than this grid's ({', '.join(f'{k}={want[k]!r}' for k in diff)}); "
                                  "pass the same arguments, or use another --out for these")  # fmt: skip
     return todo
+
+
+def _differs(done: Any, want: Any) -> bool:
+    """Whether a finished run's setting differs from the grid's; inside nested settings (a
+    recipe's ``train`` config, say) a key the finished run does not record is not compared either."""
+    if isinstance(done, dict) and isinstance(want, dict):
+        return any(k in done and _differs(done[k], v) for k, v in want.items())
+    return bool(done != want)
 
 
 @contextlib.contextmanager

@@ -93,6 +93,13 @@ def test_grid_resumes_refuses_mixing_and_runs_in_processes(tmp_path: Path, capsy
     assert len(run_grid(new_field, _square, tmp_path, progress=False)[0]) == 1
     with pytest.raises(MixedGridError, match=r"other settings \(refine='weighted'\) than this grid's \(refine='auto'\)"):
         run_grid(new_field, _square, tmp_path, progress=False, legacy={"refine": "weighted"})
+    # The same inside nested settings (a recipe's `train` config that gains a field).
+    nested = [Cell(f"n{i}", f"n={i}", (i,), {"train": {"lr": 0.1}}) for i in range(2)]
+    run_grid(nested, _square, tmp_path, progress=False)
+    grown = [Cell(f"n{i}", f"n={i}", (i,), {"train": {"lr": 0.1, "estimator": "auto"}}) for i in range(2)]
+    assert "0 runs to do, 2 done already" in (run_grid(grown, _square, tmp_path, progress=False), capsys.readouterr().out)[1]
+    with pytest.raises(MixedGridError, match=r"other settings \(train=\{'lr': 0.1\}\) than this grid's \(train=\{'lr': 0.2"):
+        run_grid([Cell("n0", "n=0", (0,), {"train": {"lr": 0.2, "estimator": "auto"}})], _square, tmp_path, progress=False)
     more = [*cells, Cell("x3", "x=3", (3,), {"scale": 1}), Cell("x4", "x=4", (4,), {"scale": 1})]
     rows, failed = run_grid(more, _square, tmp_path, jobs=2, progress=False)
     assert failed == 0 and [r["y"] for r in rows] == [0, 1, 4, 9, 16]
