@@ -203,7 +203,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, GridOptions]:
                       standin_image_size=8, standin_per_domain=40)
     backbone = replace(backbone, **{k: v for k, v in args.given(BackboneSpec).items() if k != "pretrained"},
                        pretrained=backbone.pretrained and args.given(BackboneSpec).get("pretrained", True))  # fmt: skip
-    train = replace(train, **args.given(TrainConfig))
+    try:
+        train = replace(train, **args.given(TrainConfig))
+    except (TypeError, ValueError) as err:  # a wrong --estimator name or option
+        cli.error(str(err))
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         cli.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")

@@ -238,7 +238,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, GridOptions]:
     backbone = STANDIN_BACKBONE if standin else BackboneSpec()
     backbone = replace(backbone, **{k: v for k, v in given.items() if k != "pretrained"},
                        pretrained=backbone.pretrained and given.get("pretrained", True))  # fmt: skip
-    train = replace(STANDIN_TRAIN if standin else TrainConfig(), **{"disc_input": "classifier", **args.given(TrainConfig)})
+    try:
+        train = replace(STANDIN_TRAIN if standin else TrainConfig(), **{"disc_input": "classifier", **args.given(TrainConfig)})
+    except (TypeError, ValueError) as err:  # a wrong --estimator name or option
+        cli.error(str(err))
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad:
         cli.error(f"unknown methods {bad}; choose from {','.join(METHODS)}")

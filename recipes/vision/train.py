@@ -29,6 +29,7 @@ from lightning_iswbc import (
     make_union,
     weighted_mean,
 )
+from lightning_iswbc.estimators import make_estimator
 from recipes.common.loggers import finish, make_logger
 
 METHODS = ("bc", "nbcu", "dwbc", "iswbc", "iswbc_xfit")
@@ -118,6 +119,13 @@ class TrainConfig:
     estimator: str = "auto"
     accelerator: str = "auto"
     progress: bool = False
+
+    def __post_init__(self) -> None:
+        if self.estimator == "paper":
+            raise ValueError("`estimator='paper'` is the paper's discriminator: run `--methods iswbc` for it; "
+                             "`estimator` picks the cross-fitted estimator of `iswbc_xfit`")  # fmt: skip
+        if self.estimator != "auto":
+            make_estimator(self.estimator)  # a wrong name or option stops here, before any features are made
 
 
 class FeatureClassifier(pl.LightningModule):

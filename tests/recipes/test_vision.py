@@ -220,6 +220,10 @@ def test_iswbc_xfit_takes_the_named_estimator_and_its_row_says_so() -> None:
     rows = [{"method": "iswbc_xfit", "trusted": "a", "accuracy": 0.5}]
     assert "ISW-BC, estimator `crossfit`" in accuracy_table(rows, ["a"], ["iswbc_xfit"], estimator="crossfit")
     assert "ISW-BC, default estimator" in accuracy_table(rows, ["a"], ["iswbc_xfit"])
+    with pytest.raises(ValueError, match="run `--methods iswbc` for it"):
+        TrainConfig(estimator="paper")
+    with pytest.raises(ValueError, match="`estimator` should be one of"):
+        TrainConfig(estimator="bogus")
 
 
 def test_classifier_input_discriminator_finds_flipped_labels() -> None:
