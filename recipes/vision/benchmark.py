@@ -135,8 +135,7 @@ def main(cfg: Config, opts: GridOptions | None = None) -> str:
             for seed in cfg.seeds:
                 row = {"dataset": name, "trusted": trusted, "method": method, "seed": seed,
                        "n_trusted": int(e.sum()), "n_supplementary": int(s.sum()), "n_test": int(t.sum())}  # fmt: skip
-                suffix = "" if method == "iswbc" else f"_{method}"
-                weights = str(cfg.out / "weights" / f"{trusted}_seed{seed}{suffix}.npz")
+                weights = str(weights_file(cfg.out, trusted, seed, method))
                 how = {k: v for k, v in asdict(train).items() if k not in ("progress", "accelerator")}
                 settings = {**row, "split_seed": cfg.split_seed, "backbone": asdict(cfg.backbone), "train": how}
                 cells.append(Cell(f"{name}_{trusted}_{method}_s{seed}", f"{trusted} {method} seed {seed}",
@@ -147,6 +146,16 @@ def main(cfg: Config, opts: GridOptions | None = None) -> str:
                            line=lambda r: f"accuracy {100 * r['accuracy']:.2f}% ({r['seconds']:.0f}s)")  # fmt: skip
     write_csv(cfg.out / "results.csv", rows)
     return write_report(cfg, name, targets, domains, rows)
+
+
+def _suffix(method: str) -> str:
+    """ISW-BC's files keep their first names; the other weighting methods' carry ``_<method>``."""
+    return "" if method == "iswbc" else f"_{method}"
+
+
+def weights_file(out: Path, trusted: str, seed: int, method: str) -> Path:
+    """Where a run saves its union weights and their sources, and where the report reads them."""
+    return out / "weights" / f"{trusted}_seed{seed}{_suffix(method)}.npz"
 
 
 def write_report(cfg: Config, name: str, targets: list[str], domains: list[str], rows: list[dict]) -> str:
@@ -161,12 +170,11 @@ def write_report(cfg: Config, name: str, targets: list[str], domains: list[str],
     text += ["The paper's Table 4 (DomainNet, for comparison):", "", paper_table(), ""]
     names = method_names(cfg.train.estimator)
     for method in methods:  # a weight table per weighting method whose runs saved their weights
-        suffix = "" if method == "iswbc" else f"_{method}"
         hist: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         per_seed: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
         for trusted in targets:
             for seed in cfg.seeds:
-                f = cfg.out / "weights" / f"{trusted}_seed{seed}{suffix}.npz"
+                f = weights_file(cfg.out, trusted, seed, method)
                 if f.is_file():
                     z = np.load(f)
                     per_seed.setdefault(trusted, []).append((z["weights"], z["sources"]))
@@ -174,7 +182,7 @@ def write_report(cfg: Config, name: str, targets: list[str], domains: list[str],
         if per_seed:
             text += [f"Mean weight per source domain, {names[method]} (rows: trusted domain; which domains does "
                      "it trust?):", "", mean_weight_table(per_seed, ["trusted", *domains]), ""]  # fmt: skip
-            plot_weight_histograms(hist, cfg.out / f"weight_histograms{suffix}.png",
+            plot_weight_histograms(hist, cfg.out / f"weight_histograms{_suffix(method)}.png",
                                    f"{names[method]} weights per source domain ({name}, seed {cfg.seeds[0]})")
     md = "\n".join(text)
     write_markdown(cfg.out / "results.md", md)
