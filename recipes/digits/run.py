@@ -58,8 +58,9 @@ class Config:
     """Noise settings as ``kind:rate``; kind is ``symmetric`` or ``pairflip``."""
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     """Learners, a subset of bc, nbcu, iswbc, iswbc_paper, oracle."""
-    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    """One run per (setting, method, seed)."""
+    seeds: list[int] = field(default_factory=lambda: list(range(10)))
+    """One run per (setting, method, seed). Ten: with three, the table moved by more than the
+    differences it is read for (ISW-BC 94.5 on seeds 0-2 against 95.1 on all ten, symmetric 40%)."""
     n_trusted: int = 100
     """Clean trusted samples (the rest of the training split is supplementary)."""
     test_fraction: float = 0.3

@@ -11,6 +11,13 @@ seeds:
 - 0
 - 1
 - 2
+- 3
+- 4
+- 5
+- 6
+- 7
+- 8
+- 9
 n_trusted: 100
 test_fraction: 0.3
 steps: 1500
@@ -29,8 +36,9 @@ disc_weight_decay: 0.0001
 clip_max: 10.0
 disc_input: classifier
 refresh_every: 10
-out: runs/digits_auto
+resample: false
+out: runs/digits_10seeds
 jobs: 1
-progress: false
+progress: true
 verbose: false
 logger: csv
