@@ -1388,10 +1388,12 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: time per step, fit included; at the paper's one-trajectory protocol (3 seeds) Walker2d 3139 ±
 #: 252 where mean pooling collapsed one seed (2436 ± 848). It loses to mean pooling on
 #: HalfCheetah noisy expert (−220 paired) (recipes/mujoco/README.md, "Median pooling becomes the
-#: default"). Its noise model is wrong for corruption whose actions depend on the state; on
-#: HalfCheetah full replay (a SAC run's replay, 2 seeds, large heads, mean pooling) it still
-#: scored 4158 ± 32 against the conditional ratio's −54. For a worse deterministic demonstrator
-#: try ``"conditional"``.
+#: default"). Its noise model is wrong for corruption whose actions depend on the state. **On the
+#: replay of a learning agent use mean pooling** (this string without ``@pool_stat=median``): on
+#: HalfCheetah full replay (a SAC run's replay, 5 seeds) the median collapsed 2 seeds of 5 (2927 ±
+#: 1800), mean pooling scored 4134 ± 49 (the mixture calls most of such a replay noise, so an
+#: episode's median is a noise-class value; recipes/mujoco/README.md, "Full replay at 5 seeds").
+#: For a worse deterministic demonstrator try ``"conditional"``.
 EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
                     "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2@pool_stat=median")
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
