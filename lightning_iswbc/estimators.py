@@ -1384,7 +1384,7 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: 1 000 at 256, are ``"mixture@outlier=auto@pool_episodes=auto"``). Measured on the MuJoCo
 #: calibration table (8 noisy-expert and expert & random cells, 50 trusted transitions, 5 seeds):
 #: 93.3% normalised against the oracle's 90.0%, DemoDICE's 83.5% and the conditional ratio's 76.6%
-#: (91.6% with mean pooling, 93.2% with the large heads at 3.52× the cost), at 1.12× NBCU's wall
+#: (91.6% with mean pooling, 93.2% with the large heads at 3.52× the cost), at 1.16× NBCU's wall
 #: time per step, fit included; at the paper's one-trajectory protocol (3 seeds) Walker2d 3139 ±
 #: 252 where mean pooling collapsed one seed (2436 ± 848). It loses to mean pooling on
 #: HalfCheetah noisy expert (−220 paired) (recipes/mujoco/README.md, "Median pooling becomes the
