@@ -1220,12 +1220,22 @@ class EpisodePooled(RatioEstimator):
             episodes hold little of the variance (recipes/mujoco/README.md, "Episode pooling").
         init_key: the union's episode-start field.
         statistic: what each transition is pooled towards: its episode's ``"mean"`` weight (the
-            class's default), or its ``"median"`` (``pool_stat=median``; :data:`EPISODIC_DEFAULT`'s),
+            class's default), or its ``"median"`` (``pool_stat=median``),
             which a few uniform actions the inner estimator calls clean cannot lift and the holes
             at a clean episode's start cannot sink (``λ`` is chosen from the means either way).
             On MuJoCo data with the default's small heads it took a corrupted transition's weight
             from 2.6–5.5% of a clean one's to 0.0–0.7% (recipes/mujoco/README.md, "The
-            small-headed default at the paper's protocol").
+            small-headed default at the paper's protocol"). ``"auto"`` (``pool_stat=auto``;
+            :data:`EPISODIC_DEFAULT`'s): the median where it stands for its episode, else the mean.
+            The median is a poor centre where the estimator calls most of even the best episodes'
+            transitions noise (the replay of a learning agent): there it is a noise-class value.
+            So ``"auto"`` takes, over the upper half of the episodes by mean weight, the median of
+            each episode's median over its mean (logged as ``disc/pool_median_share``), and pools to
+            the medians when that is at least ``MEDIAN_SHARE`` (0.5), to the means otherwise
+            (``disc/pool_median``: 1 or 0). Measured on the MuJoCo recipe's data (seed 0): 1.00–1.20
+            in the eight calibration cells and the three at the paper's protocol, 0.065 on
+            HalfCheetah full replay, where median pooling collapsed 2 of 5 seeds and mean pooling
+            did not (recipes/mujoco/README.md, "Full replay at 5 seeds").
 
     Example:
         >>> make_estimator("mixture@pool_episodes=1").name
@@ -1238,8 +1248,11 @@ class EpisodePooled(RatioEstimator):
     RULES = ("auto", "r2")
     #: The default episode-start field (the MuJoCo recipe's and DemoDICE's).
     INIT_KEY = "is_init"
-    #: What a transition can be pooled towards.
-    STATISTICS = ("mean", "median")
+    #: What a transition can be pooled towards (``"auto"``: the median where it stands for its episode).
+    STATISTICS = ("mean", "median", "auto")
+    #: ``statistic="auto"`` pools to the medians when, over the upper half of the episodes by mean
+    #: weight, an episode's median is typically at least this share of its mean.
+    MEDIAN_SHARE = 0.5
 
     def __init__(self, inner: RatioEstimator, strength: float | str = 1.0, init_key: str = INIT_KEY,
                  statistic: str = "mean") -> None:  # fmt: skip
@@ -1288,9 +1301,20 @@ class EpisodePooled(RatioEstimator):
                 lam = 0.0
         else:
             lam = float(self.strength)
-        centre = mean if self.statistic == "mean" else self._episode_medians(w, ep, n_ep)
+        extra: dict[str, float] = {}
+        if self.statistic == "mean":
+            centre = mean
+        else:
+            centre = self._episode_medians(w, ep, n_ep)
+            if self.statistic == "auto":
+                upper = mean >= mean.quantile(0.5)
+                share = float((centre[upper] / mean[upper].clamp_min(1e-30)).median())
+                use_median = share >= self.MEDIAN_SHARE
+                centre = centre if use_median else mean
+                extra = {"disc/pool_median_share": share, "disc/pool_median": float(use_median)}
         pooled = (1 - lam) * w + lam * centre[ep]
-        self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep), "disc/episode_strength": lam}
+        self.diagnostics = {**self.inner.diagnostics, "disc/pooled_episodes": float(n_ep), "disc/episode_strength": lam,
+                            **extra}  # fmt: skip
         self._fits += 1
         return (pooled.clamp_min(1e-30).log() + top).clamp(min=-30.0)
 
@@ -1379,7 +1403,8 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: episode starts (``is_init`` on its samples, as the MuJoCo recipe's data do): the action-noise
 #: mixture with the per-dimension outlier share chosen against its own noise, pooled over each
 #: episode as far as the episode weights stand out (``λ = 1 − 1/F``, :class:`EpisodePooled`),
-#: towards each episode's **median** weight (``pool_stat=median``), with small heads fitted quickly
+#: towards each episode's **median** weight where the median stands for its episode, else its mean
+#: (``pool_stat=auto``: :class:`EpisodePooled`'s ``statistic``), with small heads fitted quickly
 #: (64-64, 300 + 2 × 500 steps at batch 128; the estimator's own defaults, 256-256 and 500 + 3 ×
 #: 1 000 at 256, are ``"mixture@outlier=auto@pool_episodes=auto"``). Measured on the MuJoCo
 #: calibration table (8 noisy-expert and expert & random cells, 50 trusted transitions, 5 seeds):
@@ -1388,14 +1413,15 @@ ESTIMATORS = ("paper", "crossfit", "conditional", "factorised", "mixture")
 #: time per step, fit included; at the paper's one-trajectory protocol (3 seeds) Walker2d 3139 ±
 #: 252 where mean pooling collapsed one seed (2436 ± 848). It loses to mean pooling on
 #: HalfCheetah noisy expert (−220 paired) (recipes/mujoco/README.md, "Median pooling becomes the
-#: default"). Its noise model is wrong for corruption whose actions depend on the state. **On the
-#: replay of a learning agent use mean pooling** (this string without ``@pool_stat=median``): on
-#: HalfCheetah full replay (a SAC run's replay, 5 seeds) the median collapsed 2 seeds of 5 (2927 ±
-#: 1800), mean pooling scored 4134 ± 49 (the mixture calls most of such a replay noise, so an
-#: episode's median is a noise-class value; recipes/mujoco/README.md, "Full replay at 5 seeds").
+#: default"). Its noise model is wrong for corruption whose actions depend on the state. On the
+#: replay of a learning agent the mixture calls most transitions noise, so an episode's median is a
+#: noise-class value: on HalfCheetah full replay (a SAC run's replay, 5 seeds) median pooling
+#: collapsed 2 seeds of 5 (2927 ± 1800) and mean pooling scored 4134 ± 49; ``pool_stat=auto`` picks
+#: the mean there and the median in every calibration cell (recipes/mujoco/README.md, "Full replay
+#: at 5 seeds").
 #: For a worse deterministic demonstrator try ``"conditional"``.
 EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
-                    "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2@pool_stat=median")
+                    "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2@pool_stat=auto")
 #: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
 #: (The best mixture without pooling, ``"mixture@outlier=auto@refit_floor=0.3@floor_rounds=1"``,
 #: tied it on the MuJoCo table: 76.7% against 76.6% normalised, recipes/mujoco/README.md, "The

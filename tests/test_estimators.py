@@ -324,7 +324,7 @@ def test_estimator_options_are_checked() -> None:
     assert isinstance(est.inner, MixtureActionRatio) and est.inner.outlier == "auto"
     # The small, quick heads of the default (the cost target), not the estimator's own defaults.
     assert (est.inner.hidden_sizes, est.inner.steps, est.inner.refine_steps, est.inner.rounds) == ((64, 64), 300, 500, 2)
-    assert est.statistic == "median"  # pooled towards each episode's median weight
+    assert est.statistic == "auto"  # pooled towards each episode's median weight where it stands for the episode
     assert DiscriminatorCallback({**expert, **starts}, episodic, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
@@ -559,7 +559,7 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
     torch.testing.assert_close(cb.weights, torch.tensor([1.0] * 4 + [2.0] * 3 + [0.01] * 3))
     est_m = make_estimator("mixture@pool_episodes=1@pool_stat=median")
     assert isinstance(est_m, EpisodePooled) and est_m.statistic == "median"
-    with pytest.raises(ValueError, match="should be one of \\('mean', 'median'\\)"):
+    with pytest.raises(ValueError, match="should be one of \\('mean', 'median', 'auto'\\)"):
         EpisodePooled(FixedRatio(w.log()), statistic="mode")
     with pytest.raises(ValueError, match="add pool_episodes=λ"):
         make_estimator("mixture@pool_stat=median")
@@ -572,6 +572,36 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
     with pytest.raises(ValueError, match="needs each sample's episode start"):
         fit_weights({k: v for k, v in expert.items() if k != "is_init"}, no_starts, EpisodePooled(FixedRatio(w.log())),
                     target_embedding="identity")  # fmt: skip
+
+
+def test_episode_pooling_auto_statistic_takes_the_median_only_where_it_stands_for_its_episode() -> None:
+    # Ten supplementary episodes of 10. "whole": clean episodes are mostly clean transitions (a few
+    # holes), noisy ones all noise: the median stands for each episode. "replay": every episode is
+    # mostly transitions called noise, the better ones with more called clean (a learning agent's
+    # replay): the medians are all noise-class values and would rank nothing.
+    n_ep, length = 10, 10
+    starts = torch.arange(n_ep * length) % length == 0
+    expert = {"obs": torch.randn(length, 2), "action": torch.zeros(length, 1), "is_init": starts[:length]}
+    supp = {"obs": torch.randn(n_ep * length, 2), "action": torch.zeros(n_ep * length, 1), "is_init": starts}
+    step = torch.arange(n_ep * length) % length
+    episode = torch.arange(n_ep * length) // length
+    whole = torch.where(episode % 2 == 0, torch.where(step == 0, 0.01, 1.5), torch.tensor(0.01))
+    replay = torch.where(step < episode // 2, 2.0, 0.01 * (1 + episode / 10))  # episode k: k // 2 clean-looking steps
+    for name, w_s, median in (("whole", whole, True), ("replay", replay, False)):
+        w = torch.cat([torch.full((length,), 1.5), w_s])
+        auto = EpisodePooled(FixedRatio(w.log()), statistic="auto")
+        cb = fit_weights(expert, supp, auto, target_embedding="identity", clip_max=None, normalize=False)
+        want = EpisodePooled(FixedRatio(w.log()), statistic="median" if median else "mean")
+        ref = fit_weights(expert, supp, want, target_embedding="identity", clip_max=None, normalize=False)
+        assert cb.weights is not None and ref.weights is not None
+        torch.testing.assert_close(cb.weights, ref.weights)
+        assert auto.diagnostics["disc/pool_median"] == float(median), name
+        share = auto.diagnostics["disc/pool_median_share"]
+        assert (share >= EpisodePooled.MEDIAN_SHARE) == median, (name, share)
+    # On the replay the mean keeps the ranking of the episodes, the median flattens it to noise values.
+    means = replay.reshape(n_ep, length).mean(1)
+    assert bool((means[1:] >= means[:-1]).all()) and float(means[-1] / means[0]) > 10
+    assert make_estimator("mixture@pool_episodes=auto@pool_stat=auto").statistic == "auto"  # type: ignore[attr-defined]
 
 
 def test_episode_pooling_auto_pools_whole_episode_corruption_and_not_scattered_noise() -> None:

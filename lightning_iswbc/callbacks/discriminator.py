@@ -48,8 +48,9 @@ class DiscriminatorCallback(WeightingCallback):
     Estimators (``estimator=``):
         - ``"auto"`` (default): ``"factorised"`` for discrete targets (``target_embedding``
           ``"onehot"``/``"random_projection"``); for continuous ones the action-noise mixture
-          pooled over each episode towards its median weight
-          (``"mixture@outlier=auto@pool_episodes=auto@pool_stat=median"`` with small, quickly
+          pooled over each episode towards its median weight where the median stands for the
+          episode, else its mean
+          (``"mixture@outlier=auto@pool_episodes=auto@pool_stat=auto"`` with small, quickly
           fitted heads) when the union's samples mark episode starts (``is_init``),
           ``"conditional"`` otherwise
           (:data:`~lightning_iswbc.estimators.DISCRETE_DEFAULT`,
