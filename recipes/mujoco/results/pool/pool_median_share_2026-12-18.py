@@ -38,9 +38,9 @@ for spec in sys.argv[1].split(","):
     spear = np.corrcoef(rm, rd)[0, 1]
     lm, ld = np.log(np.maximum(m, 1e-12)), np.log(np.maximum(d, 1e-12))
     plog = np.corrcoef(lm, ld)[0, 1]
-    top = m >= np.quantile(m, 0.5)
-    ratio_top = float(np.median(d[top] / np.maximum(m[top], 1e-12)))
-    noise = cb.estimator.diagnostics.get("disc/mixture_noise_fraction", float("nan"))
+    diag = cb.estimator.diagnostics  # the share and the choice as the default's `pool_stat=auto` computes them
+    share, noise = diag["disc/pool_median_share"], diag.get("disc/mixture_noise_fraction", float("nan"))
     print(f"{spec}: episodes {n} pearson {pear:.3f} spearman {spear:.3f} log-pearson {plog:.3f} "
-          f"median/mean in the upper half of episodes {ratio_top:.3f} noise {noise:.2f} "
+          f"median/mean in the upper half of episodes {share:.3f} (median used: {diag['disc/pool_median']:.0f}) "
+          f"noise {noise:.2f} "
           f"({time.time() - t:.0f}s)", flush=True)
