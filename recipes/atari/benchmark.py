@@ -30,8 +30,10 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import sys
 from dataclasses import asdict, dataclass, replace
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -41,14 +43,14 @@ from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, run_grid
 from recipes.common.loggers import describe
 from recipes.common.progress import quiet_lightning
-from recipes.common.results import Stat, pivot, write_csv, write_markdown
+from recipes.common.results import Stat, markdown, mean_std, paired, pivot, write_csv, write_markdown
 
 # MsPacman, bc,nbcu,iswbc, both settings: ≈ 17 min of one core.
 SMALL = dict(steps=2000, batch_size=32, first=None, eval_episodes=5, eval_max_steps=2000)
 PAPER = dict(steps=200_000, batch_size=256, first=100_000, eval_episodes=10, eval_max_steps=27_000)  # Appendix H.1.2
-# MinAtar (10x10 states, a ~130k-parameter CNN): a first guess at the budget, not yet shown to make BC learn
-# the expert (pass --steps / --batch-size for the table); evaluation as the
-# DQN's greedy scores in scores.json (20 episodes of at most 10k steps).
+# MinAtar (10x10 states, a ~130k-parameter CNN): BC on the expert checkpoint alone reached the expert's
+# greedy score on Breakout (14.05 against 13.65) and 71% of it on SpaceInvaders at this budget (README);
+# evaluation as the DQN's greedy scores in scores.json (20 episodes of at most 10k steps).
 MINATAR = dict(steps=10_000, batch_size=128, first=None, eval_episodes=20, eval_max_steps=10_000)
 MINATAR_METHODS = "bc,nbcu,iswbc,iswbc_xfit,demodice,dwbc,oracle"
 # The paper's Table 3 (raw scores), for the README's side-by-side table.
@@ -130,6 +132,62 @@ def summarise(rows: list[dict], data_dir: str) -> str:
                  leading=leading) + "\n"  # fmt: skip
 
 
+#: Two methods are "told apart" where their paired difference over the seeds exceeds this many standard errors.
+APART = 2.0
+
+
+def comparisons(rows: list[dict], data_dir: str) -> str:
+    """Markdown, per game: every method paired over the seeds against the setting's best method and, where the
+    oracle ran, against the oracle (mean difference ± standard error, ``*`` beyond :data:`APART` of them); then
+    what a valid table needs (issue 12): the expert checkpoint's score against the random policy's, whether the
+    oracle leads or ties, and the pairs of methods told apart."""
+    text = []
+    for game in sorted({r["game"] for r in rows}):
+        sel_game = [r for r in rows if r["game"] == game]
+        digits = 2 if any(r.get("expert_ckpt") not in (None, "") for r in sel_game) else 0
+        body, apart, above_oracle, below_oracle = [], [], [], []
+        for setting in sorted({r["setting"] for r in sel_game}):
+            sel = [r for r in sel_game if r["setting"] == setting]
+            methods = [m for m in METHODS if any(r["method"] == m for r in sel)]
+            scores = {m: [float(r["score"]) for r in sel if r["method"] == m] for m in methods}
+            best = max(methods, key=lambda m: statistics.fmean(scores[m]))
+            for m in methods:
+                vs_best = "best" if m == best else _paired(sel, m, best, digits)
+                vs_oracle = "" if "oracle" not in methods or m == "oracle" else _paired(sel, m, "oracle", digits)
+                body.append([setting, m, mean_std(scores[m], digits, ddof=1), vs_best, vs_oracle])
+                p = paired(sel, "method", m, "oracle", "score") if "oracle" in methods and m != "oracle" else None
+                if p is not None and p.z > APART:
+                    above_oracle.append(f"{m} {p.format(digits)}")
+                elif p is not None and p.z < -APART:
+                    below_oracle.append(f"{m} {p.format(digits)}")
+            for a, b in combinations(methods, 2):
+                p = paired(sel, "method", a, b, "score")
+                if p is not None and abs(p.z) > APART:
+                    hi, lo = (a, b) if p.mean > 0 else (b, a)
+                    apart.append(f"{setting}: {hi} over {lo} by {abs(p.mean):.{digits}f} ± {p.se:.{digits}f} ({abs(p.z):.1f} SE)")
+        expert_ckpt = next((int(r["expert_ckpt"]) for r in sel_game if r.get("expert_ckpt") not in (None, "")), 49)
+        rnd, exp = reference_scores(data_dir, game, expert_ckpt)
+        lines = [f"Paired over seeds, {game}: each method's mean difference to the setting's best and to the oracle "
+                 f"± its standard error (`*`: more than {APART:g} standard errors).", "",
+                 markdown(["setting", "method", "score (mean ± sample std)", "− best", "− oracle"], body), "",
+                 f"What a valid table needs (issue 12), {game}:",
+                 "- the expert well above random: " + ("no scores.json" if None in (rnd, exp) else
+                                                       f"expert {exp:.{digits}f}, random {rnd:.{digits}f}")]  # fmt: skip
+        if any(r["method"] == "oracle" for r in sel_game):
+            lines.append("- the oracle leads or ties: " + ("yes" if not above_oracle else "no") +
+                         f" (above it by more than {APART:g} SE: {', '.join(above_oracle) or 'none'}; "
+                         f"below it: {', '.join(below_oracle) or 'none'})")  # fmt: skip
+        lines.append(f"- pairs told apart (more than {APART:g} SE): " + (str(len(apart)) if apart else "none"))
+        lines += [f"  - {a}" for a in apart]
+        text.append("\n".join(lines) + "\n")
+    return "\n".join(text)
+
+
+def _paired(rows: list[dict], a: str, b: str, digits: int) -> str:
+    p = paired(rows, "method", a, b, "score")
+    return "–" if p is None else p.format(digits, APART)
+
+
 def plot(rows: list[dict], out: str) -> None:
     """One bar chart per (game, setting): mean score per method with the seeds' std."""
     import matplotlib
@@ -158,7 +216,7 @@ class Grid:
         suite: ``ale`` (84x84 Atari) or ``minatar`` (10x10xC MinAtar).
         games: default MsPacman (ale), breakout (minatar).
         settings: ``full_replay`` and/or ``noisy_expert``.
-        methods: default bc,nbcu,iswbc (ale), bc,nbcu,iswbc,demodice,dwbc,oracle (minatar).
+        methods: default bc,nbcu,iswbc (ale), bc,nbcu,iswbc,iswbc_xfit,demodice,dwbc,oracle (minatar).
         seeds: one run per seed.
         data: one replay directory per game (default runs/atari_data, data/minatar with --suite minatar).
         paper: paper scale (ALE): batch 256, 200k steps, 100k transitions, 10 episodes.
@@ -231,7 +289,7 @@ def main(argv: list[str] | None = None) -> None:
                                 line=lambda r: f"score {r['score']:.2f} ({r['steps_per_s']:.0f} steps/s)")  # fmt: skip
     if rows:
         write_csv(out / "results.csv", rows)
-        text = summarise(rows, data)
+        text = summarise(rows, data) + "\n" + comparisons(rows, data)
         if minatar:
             for game in sorted({r["game"] for r in rows}):
                 cell = next(c for c in cells if c.args[0].game == game).args[0]

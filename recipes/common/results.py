@@ -26,11 +26,13 @@ from typing import Any
 
 __all__ = [
     "Column",
+    "Paired",
     "Stat",
     "count",
     "group",
     "markdown",
     "mean_std",
+    "paired",
     "paper_column",
     "pivot",
     "read_csv",
@@ -174,6 +176,53 @@ def pivot(rows: Sequence[dict[str, Any]], by: Sequence[str], across: str, stat: 
         cells = {c: [r for r in groups[k] if r[across] == c] for c in cols}
         body.append([*k, *(stat.cell(k, cells[c]) for c in cols), *(fn(k, cells) for _, fn in extra)])
     return markdown([*(headers or by), *map(str, cols), *(h for h, _ in extra)], body)
+
+
+@dataclass(frozen=True)
+class Paired:
+    """One arm's paired difference to another over the units (seeds) both ran.
+
+    Attributes:
+        mean: the mean of ``arm − reference`` over the shared units.
+        se: its standard error (sample std of the differences / √n; NaN for fewer than 2 units).
+        n: the number of shared units.
+    """
+
+    mean: float
+    se: float
+    n: int
+
+    @property
+    def z(self) -> float:
+        """``mean / se`` (NaN where the standard error is NaN; ±inf where it is 0 and the mean is not)."""
+        if math.isnan(self.se):
+            return math.nan
+        if self.se == 0:
+            return 0.0 if self.mean == 0 else math.copysign(math.inf, self.mean)
+        return self.mean / self.se
+
+    def format(self, digits: int = 1, apart: float = 2.0) -> str:
+        """``"+1.2 ± 0.4"``, with `` *`` where it is more than ``apart`` standard errors; ``(1 seed)`` for one unit."""
+        text = f"{self.mean:+.{digits}f}"
+        if self.n < 2:
+            return text + f" ({self.n} seed)"
+        return text + f" ± {self.se:.{digits}f}" + (" *" if abs(self.z) > apart else "")
+
+
+def paired(rows: Sequence[dict[str, Any]], arm: str, a: Any, b: Any, value: str, unit: str = "seed") -> Paired | None:
+    """The paired difference ``a − b`` of ``value`` between two arms (values of the field ``arm``, e.g. two
+    methods) over the ``unit`` values (seeds) both have a number for; ``None`` when they share none.
+    The rows should be one group already (one game and setting, say)."""
+    def by_unit(name: Any) -> dict[Any, float]:
+        return {r[unit]: float(r[value]) for r in rows if r[arm] == name and _floats([r.get(value)])}
+
+    xa, xb = by_unit(a), by_unit(b)
+    shared = [u for u in xa if u in xb]
+    if not shared:
+        return None
+    diffs = [xa[u] - xb[u] for u in shared]
+    se = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan
+    return Paired(statistics.fmean(diffs), se, len(diffs))
 
 
 def read_csv(path: str | Path) -> list[dict[str, str]]:

@@ -11,7 +11,7 @@ import yaml
 
 from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, MixedGridError, run_grid
-from recipes.common.results import Stat, count, mean_std, paper_column, pivot, read_csv, summary, write_csv
+from recipes.common.results import Stat, count, mean_std, paired, paper_column, pivot, read_csv, summary, write_csv
 
 
 @dataclass
@@ -120,6 +120,20 @@ def test_results_tables_and_csv(tmp_path: Path) -> None:
     path = write_csv(tmp_path / "results.csv", rows)
     back = read_csv(path)
     assert list(back[0]) == ["m", "g", "acc"] and back[1]["acc"] == "0.7"  # the curve stays in the per-run file
+
+
+def test_paired_difference_uses_the_seeds_both_arms_ran() -> None:
+    rows = [{"method": "a", "seed": s, "score": v} for s, v in ((0, 10.0), (1, 12.0), (2, 17.0), (3, 99.0))]
+    rows += [{"method": "b", "seed": s, "score": v} for s, v in ((0, 9.0), (1, 10.0), (2, 14.0), (4, 0.0))]
+    rows.append({"method": "b", "seed": 3, "score": ""})  # a failed run's blank cell is not a seed b ran
+    p = paired(rows, "method", "a", "b", "score")
+    assert p is not None and p.n == 3 and p.mean == pytest.approx(2.0)  # differences 1, 2, 3 on seeds 0-2
+    assert p.se == pytest.approx(1 / 3**0.5) and p.z == pytest.approx(2 * 3**0.5)
+    assert p.format(2) == "+2.00 ± 0.58 *" and p.format(1, apart=4.0) == "+2.0 ± 0.6"
+    assert paired(rows, "method", "b", "a", "score").format(1) == "-2.0 ± 0.6 *"
+    one = paired(rows[:1] + rows[4:5], "method", "a", "b", "score")
+    assert one is not None and one.n == 1 and one.format(1) == "+1.0 (1 seed)"
+    assert paired(rows, "method", "a", "c", "score") is None
 
 
 GRID_SCRIPT = """

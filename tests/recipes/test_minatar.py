@@ -155,6 +155,10 @@ def test_benchmark_on_a_tiny_dqn_run_trains_and_scores_every_method(tmp_path, ca
     assert f"| random policy | 0% | – | {scores['random']['mean']:.2f} (2) | – |" in table
     assert f"| ckpt 1 | supplementary (noisy: actions made random) | 160 | {scores['ckpt1']['mean']:.2f} (2) |" in table
     assert f"| ckpt 2 | expert | 240 | {scores['ckpt2']['mean']:.2f} (2) |" in table
+    # Under it, the methods paired over the seeds and what a valid table needs.
+    assert "Paired over seeds, breakout" in table and "| noisy_expert | oracle |" in table
+    assert "- the oracle leads or ties: " in table and "- pairs told apart (more than 2 SE): " in table
+    assert "(1 seed)" in table  # one seed: a difference, no standard error
     assert (out / "breakout_noisy_expert.png").exists()
     # Resumes: a second call trains nothing; other checkpoints are refused.
     mtime = os.path.getmtime(out / "runs" / "breakout_noisy_expert_bc_s0.json")
@@ -184,3 +188,23 @@ def test_oracle_is_refused_where_every_buffer_is_clean(tmp_path):
     with pytest.raises(ValueError, match="clean supplementary"):
         run(Config(suite="minatar", data_dir=str(tmp_path), method="oracle", setting="noisy_expert", expert_ckpt=1,
                    supplementary_ckpts=(0,), noisy_ckpt=0))  # fmt: skip
+
+
+def test_comparisons_say_whether_the_oracle_leads_and_which_methods_are_apart(tmp_path):
+    from recipes.atari.benchmark import comparisons
+
+    (tmp_path / "pong").mkdir()
+    (tmp_path / "pong" / "scores.json").write_text(json.dumps({"random": {"mean": 1.0}, "ckpt2": {"mean": 9.0}}))
+    base = {"game": "pong", "setting": "noisy_expert", "expert_ckpt": "2"}
+    scores = {"bc": (2.0, 3.0, 2.5, 2.0), "nbcu": (6.0, 7.5, 6.5, 7.0), "oracle": (5.0, 6.0, 5.5, 6.5)}
+    rows = [{**base, "method": m, "seed": s, "score": v} for m, vs in scores.items() for s, v in enumerate(vs)]
+    text = comparisons(rows, str(tmp_path))
+    assert "| noisy_expert | nbcu | 6.75 ± 0.65 | best | +1.00 ± 0.20 * |" in text
+    assert "| noisy_expert | oracle | 5.75 ± 0.65 | -1.00 ± 0.20 * | |" in text
+    assert "- the expert well above random: expert 9.00, random 1.00" in text
+    assert "- the oracle leads or ties: no (above it by more than 2 SE: nbcu +1.00 ± 0.20 *; below it: bc -3.38 ± 0.38 *)" in text
+    assert "  - noisy_expert: nbcu over bc by 4.38 ± 0.24 (18.3 SE)" in text
+    # The oracle ahead of every method, none of them apart from each other but for it: it leads.
+    scores["nbcu"] = (4.0, 5.0, 4.5, 5.5)
+    rows = [{**base, "method": m, "seed": s, "score": v} for m, vs in scores.items() for s, v in enumerate(vs)]
+    assert "- the oracle leads or ties: yes (above it by more than 2 SE: none;" in comparisons(rows, str(tmp_path))
