@@ -1,12 +1,13 @@
 """Is it the weights or the L2 term? SpaceInvaders full replay: NBCU trained with the L2 term 1e-4 on the policy's
 weights that every ``iswbc*`` method adds (the published code's), so with uniform weights it is what ``iswbc_xfit``
-trains when its weights are flat (recipes/atari/README.md, "Reading"). Not part of the recipe; kept so the numbers
+trains when its weights are flat (recipes/atari/README.md, the SpaceInvaders reading under "The table"). Not part of the recipe; kept so the numbers
 can be rerun (the suite's defaults, seeds as given):
 
     python recipes/atari/results/minatar/l2_2026-12-18.py space_invaders 1,4,0
     python recipes/atari/results/minatar/l2_2026-12-18.py space_invaders 1 plain   # the control: the grid's NBCU
 
-Output of that command: ``l2_2026-12-18.txt``.
+Output of those commands (their score lines; 2026-12-18 03:15–03:25 UTC, one thread beside two other jobs):
+``l2_2026-12-18.txt``.
 """
 
 import sys
