@@ -30,10 +30,8 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import sys
 from dataclasses import asdict, dataclass, replace
-from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +41,7 @@ from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, run_grid
 from recipes.common.loggers import describe
 from recipes.common.progress import quiet_lightning
-from recipes.common.results import Stat, markdown, mean_std, paired, pivot, write_csv, write_markdown
+from recipes.common.results import Stat, paired_report, pivot, write_csv, write_markdown
 
 # MsPacman, bc,nbcu,iswbc, both settings: ≈ 17 min of one core.
 SMALL = dict(steps=2000, batch_size=32, first=None, eval_episodes=5, eval_max_steps=2000)
@@ -143,49 +141,25 @@ def comparisons(rows: list[dict], data_dir: str) -> str:
     oracle leads or ties, and the pairs of methods told apart."""
     text = []
     for game in sorted({r["game"] for r in rows}):
-        sel_game = [r for r in rows if r["game"] == game]
-        digits = 2 if any(r.get("expert_ckpt") not in (None, "") for r in sel_game) else 0
-        body, apart, above_oracle, below_oracle = [], [], [], []
-        for setting in sorted({r["setting"] for r in sel_game}):
-            sel = [r for r in sel_game if r["setting"] == setting]
-            methods = [m for m in METHODS if any(r["method"] == m for r in sel)]
-            scores = {m: [float(r["score"]) for r in sel if r["method"] == m] for m in methods}
-            best = max(methods, key=lambda m: statistics.fmean(scores[m]))
-            for m in methods:
-                vs_best = "best" if m == best else _paired(sel, m, best, digits)
-                vs_oracle = "" if "oracle" not in methods or m == "oracle" else _paired(sel, m, "oracle", digits)
-                body.append([setting, m, mean_std(scores[m], digits, ddof=1), vs_best, vs_oracle])
-                p = paired(sel, "method", m, "oracle", "score") if "oracle" in methods and m != "oracle" else None
-                if p is not None and p.z > APART:
-                    above_oracle.append(f"{m} {p.format(digits)}")
-                elif p is not None and p.z < -APART:
-                    below_oracle.append(f"{m} {p.format(digits)}")
-            for a, b in combinations(methods, 2):
-                p = paired(sel, "method", a, b, "score")
-                if p is not None and abs(p.z) > APART:
-                    hi, lo = (a, b) if p.mean > 0 else (b, a)
-                    apart.append(f"{setting}: {hi} over {lo} by {abs(p.mean):.{digits}f} ± {p.se:.{digits}f} ({abs(p.z):.1f} SE)")
-        expert_ckpt = next((int(r["expert_ckpt"]) for r in sel_game if r.get("expert_ckpt") not in (None, "")), 49)
+        sel = [r for r in rows if r["game"] == game]
+        digits = 2 if any(r.get("expert_ckpt") not in (None, "") for r in sel) else 0
+        rep = paired_report(sel, by=("setting",), arm="method", value="score", order=METHODS, reference="oracle",
+                            digits=digits, apart=APART)  # fmt: skip
+        expert_ckpt = next((int(r["expert_ckpt"]) for r in sel if r.get("expert_ckpt") not in (None, "")), 49)
         rnd, exp = reference_scores(data_dir, game, expert_ckpt)
         lines = [f"Paired over seeds, {game}: each method's mean difference to the setting's best and to the oracle "
-                 f"± its standard error (`*`: more than {APART:g} standard errors).", "",
-                 markdown(["setting", "method", "score (mean ± sample std)", "− best", "− oracle"], body), "",
+                 f"± its standard error (`*`: more than {APART:g} standard errors).", "", rep.table, "",
                  f"What a valid table needs (issue 12), {game}:",
                  "- the expert well above random: " + ("no scores.json" if None in (rnd, exp) else
                                                        f"expert {exp:.{digits}f}, random {rnd:.{digits}f}")]  # fmt: skip
-        if any(r["method"] == "oracle" for r in sel_game):
-            lines.append("- the oracle leads or ties: " + ("yes" if not above_oracle else "no") +
-                         f" (above it by more than {APART:g} SE: {', '.join(above_oracle) or 'none'}; "
-                         f"below it: {', '.join(below_oracle) or 'none'})")  # fmt: skip
-        lines.append(f"- pairs told apart (more than {APART:g} SE): " + (str(len(apart)) if apart else "none"))
-        lines += [f"  - {a}" for a in apart]
+        if any(r["method"] == "oracle" for r in sel):
+            lines.append("- the oracle leads or ties: " + ("no" if rep.above_reference else "yes") +
+                         f" (above it by more than {APART:g} SE: {', '.join(rep.above_reference) or 'none'}; "
+                         f"below it: {', '.join(rep.below_reference) or 'none'})")  # fmt: skip
+        lines.append(f"- pairs told apart (more than {APART:g} SE): " + (str(len(rep.apart)) if rep.apart else "none"))
+        lines += [f"  - {a}" for a in rep.apart]
         text.append("\n".join(lines) + "\n")
     return "\n".join(text)
-
-
-def _paired(rows: list[dict], a: str, b: str, digits: int) -> str:
-    p = paired(rows, "method", a, b, "score")
-    return "–" if p is None else p.format(digits, APART)
 
 
 def plot(rows: list[dict], out: str) -> None:

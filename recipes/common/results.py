@@ -21,18 +21,21 @@ import os
 import statistics
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from itertools import combinations
 from pathlib import Path
 from typing import Any
 
 __all__ = [
     "Column",
     "Paired",
+    "PairedReport",
     "Stat",
     "count",
     "group",
     "markdown",
     "mean_std",
     "paired",
+    "paired_report",
     "paper_column",
     "pivot",
     "read_csv",
@@ -223,6 +226,67 @@ def paired(rows: Sequence[dict[str, Any]], arm: str, a: Any, b: Any, value: str,
     diffs = [xa[u] - xb[u] for u in shared]
     se = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan
     return Paired(statistics.fmean(diffs), se, len(diffs))
+
+
+@dataclass(frozen=True)
+class PairedReport:
+    """What :func:`paired_report` found.
+
+    Attributes:
+        table: Markdown, one row per group and arm: mean ± sample std, ``− best``, ``− <reference>``.
+        apart: every pair of arms of a group more than ``apart`` standard errors apart, as text.
+        above_reference, below_reference: the arms more than ``apart`` standard errors above / below the
+            reference of their group, as text.
+    """
+
+    table: str
+    apart: list[str]
+    above_reference: list[str]
+    below_reference: list[str]
+
+
+def paired_report(rows: Sequence[dict[str, Any]], by: Sequence[str], arm: str, value: str, order: Sequence[Any],
+                  reference: Any = None, digits: int = 1, apart: float = 2.0, unit: str = "seed") -> PairedReport:  # fmt: skip
+    """The arms of every group (a cell: environment and setting) paired over the units (seeds): each arm's
+    mean ± sample std, its :func:`paired` difference to the group's best arm and, where the group has
+    ``reference`` (the oracle), to it, ± standard error, ``*`` beyond ``apart`` of them.
+
+    Args:
+        by: the keys of a group (its first columns).
+        arm: the field that tells the compared runs apart (``method``); ``order``: its values in table order.
+        value: the number compared (``score``, ``return``).
+    """
+    body: list[list[Any]] = []
+    told, above, below = [], [], []
+    for key, sel in group(rows, by).items():
+        arms = [a for a in order if any(r[arm] == a for r in sel)]
+        means = {a: statistics.fmean(_floats(r.get(value) for r in sel if r[arm] == a) or [math.nan]) for a in arms}
+        arms = [a for a in arms if not math.isnan(means[a])]
+        if not arms:
+            continue
+        best = max(arms, key=lambda a: means[a])
+        cell = " ".join(map(str, key))
+        for a in arms:
+            vs_best = "best" if a == best else _difference(sel, arm, a, best, value, unit, digits, apart)
+            has_ref = reference in arms and a != reference
+            vs_ref = _difference(sel, arm, a, reference, value, unit, digits, apart) if has_ref else ""
+            body.append([*key, a, mean_std([r.get(value) for r in sel if r[arm] == a], digits, ddof=1), vs_best, vs_ref])
+            p = paired(sel, arm, a, reference, value, unit) if has_ref else None
+            if p is not None and abs(p.z) > apart:
+                (above if p.mean > 0 else below).append(f"{cell}: {a} {p.format(digits, apart)}")
+        for a, b in combinations(arms, 2):
+            p = paired(sel, arm, a, b, value, unit)
+            if p is not None and abs(p.z) > apart:
+                hi, lo = (a, b) if p.mean > 0 else (b, a)
+                told.append(f"{cell}: {hi} over {lo} by {abs(p.mean):.{digits}f} ± {p.se:.{digits}f} ({abs(p.z):.1f} SE)")
+    header = [*by, arm, f"{value} (mean ± sample std)", "− best", f"− {reference}" if reference is not None else ""]
+    return PairedReport(markdown(header, body), told, above, below)
+
+
+def _difference(rows: Sequence[dict[str, Any]], arm: str, a: Any, b: Any, value: str, unit: str, digits: int,
+                apart: float) -> str:  # fmt: skip
+    p = paired(rows, arm, a, b, value, unit)
+    return "–" if p is None else p.format(digits, apart)
 
 
 def read_csv(path: str | Path) -> list[dict[str, str]]:

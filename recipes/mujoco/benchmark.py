@@ -30,7 +30,16 @@ from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, pending, run_grid
 from recipes.common.loggers import describe
 from recipes.common.progress import quiet_lightning
-from recipes.common.results import Stat, count, mean_std, paper_column, summary, write_csv, write_markdown
+from recipes.common.results import (
+    Stat,
+    count,
+    mean_std,
+    paired_report,
+    paper_column,
+    summary,
+    write_csv,
+    write_markdown,
+)
 from recipes.mujoco.data import SETTINGS
 from recipes.mujoco.experts import ensure_minari
 from recipes.mujoco.train import METHODS, OWN, Config, anchors, load_own, resolve, run, run_name
@@ -137,6 +146,18 @@ def paper_layout(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def paired(results: list[dict[str, Any]]) -> str:
+    """Markdown: the methods of every cell paired over the seeds (returns): each one's mean difference to the
+    cell's best method and to the oracle, ± standard error, then every pair more than 2 standard errors apart."""
+    rep = paired_report(results, by=("env", "setting", "steps"), arm="method", value="return", order=METHODS,
+                        reference="oracle", digits=0)  # fmt: skip
+    lines = ["Paired over seeds (returns; each method's mean difference to its cell's best and to the oracle "
+             "± its standard error, `*`: more than 2 standard errors):", "", rep.table, "",
+             "Pairs more than 2 standard errors apart: " + (str(len(rep.apart)) if rep.apart else "none"),
+             *(f"- {a}" for a in rep.apart)]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def plots(out: Path, results: list[dict[str, Any]]) -> None:
     import matplotlib
 
@@ -191,6 +212,7 @@ def report(out: Path, results: list[dict[str, Any]]) -> str:
     if results:
         md += "\nIn the paper's layout (normalised with our expert and random returns; the paper's with its own):\n\n"
         md += paper_layout(results)
+        md += "\n" + paired(results)
     write_markdown(out / "results.md", md)
     if results:
         plots(out, results)

@@ -202,7 +202,8 @@ def test_comparisons_say_whether_the_oracle_leads_and_which_methods_are_apart(tm
     assert "| noisy_expert | nbcu | 6.75 ± 0.65 | best | +1.00 ± 0.20 * |" in text
     assert "| noisy_expert | oracle | 5.75 ± 0.65 | -1.00 ± 0.20 * | |" in text
     assert "- the expert well above random: expert 9.00, random 1.00" in text
-    assert "- the oracle leads or ties: no (above it by more than 2 SE: nbcu +1.00 ± 0.20 *; below it: bc -3.38 ± 0.38 *)" in text
+    assert ("- the oracle leads or ties: no (above it by more than 2 SE: noisy_expert: nbcu +1.00 ± 0.20 *; "
+            "below it: noisy_expert: bc -3.38 ± 0.38 *)") in text
     assert "  - noisy_expert: nbcu over bc by 4.38 ± 0.24 (18.3 SE)" in text
     # The oracle ahead of every method, none of them apart from each other but for it: it leads.
     scores["nbcu"] = (4.0, 5.0, 4.5, 5.5)

@@ -377,6 +377,9 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
         assert (tmp_path / "out" / f).stat().st_size > 0
     md = (tmp_path / "out" / "results.md").read_text()
     assert "| Hopper-v5 (ours) | Hopper-v5 (paper) |" in md and "| noisy_expert | 200 | iswbc |" in md
+    # The methods paired over the seeds: one seed here, so a difference without a standard error.
+    assert "| env | setting | steps | method | return (mean ± sample std) | − best | − oracle |" in md
+    assert "(1 seed) |" in md and "Pairs more than 2 standard errors apart: none" in md
     for noise in ("GPU available", "Tip", "LeafSpec", "eval_env"):  # one quiet view: a bar and a line per run
         assert noise not in res.stdout + res.stderr, noise
     assert "runs: 2/2" in res.stderr and "Hopper-v5 noisy_expert iswbc s0: return" in res.stdout + res.stderr

@@ -1,7 +1,7 @@
 """Is it the weights or the L2 term? SpaceInvaders full replay: NBCU trained with the L2 term 1e-4 on the policy's
-weights that every ``iswbc*`` method adds (the published code's), so with uniform weights it is what ``iswbc_xfit``
-trains when its weights are flat (recipes/atari/README.md, the SpaceInvaders reading under "The table"). Not part of the recipe; kept so the numbers
-can be rerun (the suite's defaults, seeds as given):
+weights that every ``iswbc*`` method adds (the published code's), so with uniform weights it is what
+``iswbc_xfit`` trains when its weights are flat (recipes/atari/README.md, the SpaceInvaders reading under
+"The table"). Not part of the recipe; kept so the numbers can be rerun (the suite's defaults, seeds as given):
 
     python recipes/atari/results/minatar/l2_2026-12-18.py space_invaders 1,4,0
     python recipes/atari/results/minatar/l2_2026-12-18.py space_invaders 1 plain   # the control: the grid's NBCU

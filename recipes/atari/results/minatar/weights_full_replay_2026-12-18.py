@@ -27,8 +27,9 @@ for seed in seeds:
     L.seed_everything(seed, verbose=False)
     data = load_data(cfg)
     data.num_actions = game_actions(cfg)
-    cb = DiscriminatorCallback(data.expert, data.union, input_key="obs", target_key="action", target_embedding="onehot",
-                               num_classes=data.num_actions, estimator=cfg.estimator, clip_max=cfg.clip_max, seed=seed)  # fmt: skip
+    cb = DiscriminatorCallback(data.expert, data.union, input_key="obs", target_key="action",
+                               target_embedding="onehot", num_classes=data.num_actions, estimator=cfg.estimator,
+                               clip_max=cfg.clip_max, seed=seed)  # fmt: skip
     tr = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                    enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
     t = time.time()
