@@ -111,10 +111,15 @@ def sources_table(data_dir: str, game: str, expert: int, supplementary: tuple[in
     return "\n".join(lines) + "\n"
 
 
+def expert_checkpoints(rows: list[dict]) -> dict[str, int]:
+    """The expert checkpoint of each game whose rows name one (MinAtar's; ALE rows do not: 49)."""
+    return {r["game"]: int(r["expert_ckpt"]) for r in rows if r.get("expert_ckpt") not in (None, "")}
+
+
 def summarise(rows: list[dict], data_dir: str) -> str:
     """Markdown table: mean ± std over seeds of the raw score per game, and the normalised average."""
     games = sorted({r["game"] for r in rows})
-    expert_ckpt = {r["game"]: int(r["expert_ckpt"]) for r in rows if r.get("expert_ckpt") not in (None, "")}
+    expert_ckpt = expert_checkpoints(rows)
     refs = {g: reference_scores(data_dir, g, expert_ckpt.get(g, 49)) for g in games}
     digits = 2 if expert_ckpt else 0  # MinAtar scores are small
     leading = [["", name, *("—" if refs[g][i] is None else f"{refs[g][i]:.{digits}f}" for g in games), f"{100 * i}%"]
@@ -140,13 +145,13 @@ def comparisons(rows: list[dict], data_dir: str) -> str:
     what a valid table needs (issue 12): the expert checkpoint's score against the random policy's, whether the
     oracle leads or ties, and the pairs of methods told apart."""
     text = []
+    expert_ckpt = expert_checkpoints(rows)
     for game in sorted({r["game"] for r in rows}):
         sel = [r for r in rows if r["game"] == game]
-        digits = 2 if any(r.get("expert_ckpt") not in (None, "") for r in sel) else 0
+        digits = 2 if game in expert_ckpt else 0
         rep = paired_report(sel, by=("setting",), arm="method", value="score", order=METHODS, reference="oracle",
                             digits=digits, apart=APART)  # fmt: skip
-        expert_ckpt = next((int(r["expert_ckpt"]) for r in sel if r.get("expert_ckpt") not in (None, "")), 49)
-        rnd, exp = reference_scores(data_dir, game, expert_ckpt)
+        rnd, exp = reference_scores(data_dir, game, expert_ckpt.get(game, 49))
         lines = [f"Paired over seeds, {game}: each method's mean difference to the setting's best and to the oracle "
                  f"± its standard error (`*`: more than {APART:g} standard errors).", "", rep.table, "",
                  f"What a valid table needs (issue 12), {game}:",

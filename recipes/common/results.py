@@ -258,6 +258,10 @@ def paired_report(rows: Sequence[dict[str, Any]], by: Sequence[str], arm: str, v
     """
     body: list[list[Any]] = []
     told, above, below = [], [], []
+
+    def shown(p: Paired | None) -> str:
+        return "–" if p is None else p.format(digits, apart)
+
     for key, sel in group(rows, by).items():
         arms = [a for a in order if any(r[arm] == a for r in sel)]
         means = {a: statistics.fmean(_floats(r.get(value) for r in sel if r[arm] == a) or [math.nan]) for a in arms}
@@ -267,11 +271,11 @@ def paired_report(rows: Sequence[dict[str, Any]], by: Sequence[str], arm: str, v
         best = max(arms, key=lambda a: means[a])
         cell = " ".join(map(str, key))
         for a in arms:
-            vs_best = "best" if a == best else _difference(sel, arm, a, best, value, unit, digits, apart)
+            vs_best = "best" if a == best else shown(paired(sel, arm, a, best, value, unit))
             has_ref = reference in arms and a != reference
-            vs_ref = _difference(sel, arm, a, reference, value, unit, digits, apart) if has_ref else ""
-            body.append([*key, a, mean_std([r.get(value) for r in sel if r[arm] == a], digits, ddof=1), vs_best, vs_ref])
             p = paired(sel, arm, a, reference, value, unit) if has_ref else None
+            body.append([*key, a, mean_std([r.get(value) for r in sel if r[arm] == a], digits, ddof=1), vs_best,
+                         shown(p) if has_ref else ""])  # fmt: skip
             if p is not None and abs(p.z) > apart:
                 (above if p.mean > 0 else below).append(f"{cell}: {a} {p.format(digits, apart)}")
         for a, b in combinations(arms, 2):
@@ -281,12 +285,6 @@ def paired_report(rows: Sequence[dict[str, Any]], by: Sequence[str], arm: str, v
                 told.append(f"{cell}: {hi} over {lo} by {abs(p.mean):.{digits}f} ± {p.se:.{digits}f} ({abs(p.z):.1f} SE)")
     header = [*by, arm, f"{value} (mean ± sample std)", "− best", f"− {reference}" if reference is not None else ""]
     return PairedReport(markdown(header, body), told, above, below)
-
-
-def _difference(rows: Sequence[dict[str, Any]], arm: str, a: Any, b: Any, value: str, unit: str, digits: int,
-                apart: float) -> str:  # fmt: skip
-    p = paired(rows, arm, a, b, value, unit)
-    return "–" if p is None else p.format(digits, apart)
 
 
 def read_csv(path: str | Path) -> list[dict[str, str]]:

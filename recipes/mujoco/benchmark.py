@@ -146,7 +146,7 @@ def paper_layout(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def paired(results: list[dict[str, Any]]) -> str:
+def paired_section(results: list[dict[str, Any]]) -> str:
     """Markdown: the methods of every cell paired over the seeds (returns): each one's mean difference to the
     cell's best method and to the oracle, ± standard error, then every pair more than 2 standard errors apart."""
     rep = paired_report(results, by=("env", "setting", "steps"), arm="method", value="return", order=METHODS,
@@ -212,7 +212,7 @@ def report(out: Path, results: list[dict[str, Any]]) -> str:
     if results:
         md += "\nIn the paper's layout (normalised with our expert and random returns; the paper's with its own):\n\n"
         md += paper_layout(results)
-        md += "\n" + paired(results)
+        md += "\n" + paired_section(results)
     write_markdown(out / "results.md", md)
     if results:
         plots(out, results)
