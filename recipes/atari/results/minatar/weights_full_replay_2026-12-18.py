@@ -7,10 +7,10 @@ reading). Not part of the recipe; kept so the numbers can be rerun:
 
 (an optional third argument names another estimator, as ``--estimator`` does).
 
-Output of the first command (2026-12-18 03:27–03:40 UTC, one thread beside two other jobs): ``weights_full_replay_2026-12-18.txt``;
-its weight metrics equal those of the grid's ``iswbc_xfit`` runs of the same seeds. Output of the Asterix command
-with ``factorised@marginal_power=1`` then the default, seed 0 (2026-12-18 06:27–06:39 UTC, beside two grid processes):
-``weights_full_replay_asterix_2026-12-18.txt``.
+Output of the first command (2026-12-18 03:27–03:40 UTC, one thread beside two other jobs):
+``weights_full_replay_2026-12-18.txt``; its weight metrics equal those of the grid's ``iswbc_xfit`` runs of the same
+seeds. Output of the Asterix command with ``factorised@marginal_power=1`` then the default, seed 0
+(2026-12-18 06:27–06:39 UTC, beside two grid processes): ``weights_full_replay_asterix_2026-12-18.txt``.
 """
 
 import sys
@@ -29,7 +29,8 @@ game, seeds = sys.argv[1], [int(s) for s in sys.argv[2].split(",")]
 estimator = sys.argv[3] if len(sys.argv) > 3 else Config.estimator
 for seed in seeds:
     cfg = Config(game=game, suite="minatar", data_dir=f"data/minatar/{game}", setting="full_replay", method="iswbc_xfit",
-                 first=None, expert_ckpt=9, supplementary_ckpts=tuple(range(9)), noisy_ckpt=8, seed=seed, estimator=estimator)  # fmt: skip
+                 first=None, expert_ckpt=9, supplementary_ckpts=tuple(range(9)), noisy_ckpt=8, seed=seed,
+                 estimator=estimator)  # fmt: skip
     L.seed_everything(seed, verbose=False)
     data = load_data(cfg)
     data.num_actions = game_actions(cfg)
