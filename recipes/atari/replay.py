@@ -131,7 +131,8 @@ def read_checkpoint(directory: str, ckpt: int, first: int | None = None) -> dict
 
 # --------------------------------------------------------------------------- datasets
 class ReplayDataset(Dataset[dict[str, Tensor]]):
-    """Transitions of one or more replay slices; samples ``{"obs": uint8 [4, 84, 84], "action"}``.
+    """Transitions of one or more replay slices; samples ``{"obs": uint8 [4, 84, 84], "action", "is_init"}``
+    (``is_init``: the first step of an episode or a slice, which episode pooling of weights and DemoDICE read).
 
     Slices are concatenated; a stack never reaches across a terminal or into another
     slice: those frames are zeros. ``obs`` is ``[stack * C, H, W]`` in general: frames of
@@ -142,9 +143,8 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
             (from :func:`read_checkpoint`), all with the same frame shape.
         stack: frames per state: :data:`STACK` (4) for ALE single frames, 1 for MinAtar.
         with_next: samples also carry ``next_obs`` (the stack after the step; the same
-            stack where the episode or the slice ends), ``done`` (1.0 at a terminal or a
-            slice end) and ``is_init`` (the first step of an episode or a slice), which
-            DemoDICE needs. Built at sampling time too: nothing more is stored.
+            stack where the episode or the slice ends) and ``done`` (1.0 at a terminal or a
+            slice end), which DemoDICE needs. Built at sampling time too: nothing more is stored.
     """
 
     def __init__(self, slices: Sequence[dict[str, np.ndarray]], with_next: bool = False, stack: int = STACK) -> None:
@@ -195,13 +195,13 @@ class ReplayDataset(Dataset[dict[str, Tensor]]):
     def __getitems__(self, indices: Sequence[int] | Tensor) -> dict[str, Tensor]:
         idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
         src, _ = self.stack_indices(idx)
-        out = {"obs": self._states(src), "action": self.actions[idx].long()}
+        out = {"obs": self._states(src), "action": self.actions[idx].long(),
+               "is_init": (idx == 0) | self._cut[(idx - 1).clamp(min=0)]}  # fmt: skip
         if self.with_next:
             end = self._cut[idx]
             nxt, _ = self.stack_indices(torch.where(end, idx, idx + 1))
             out["next_obs"] = self._states(nxt)
             out["done"] = end.float()
-            out["is_init"] = (idx == 0) | self._cut[(idx - 1).clamp(min=0)]
         return out
 
     def _states(self, src: Tensor) -> Tensor:
@@ -350,8 +350,8 @@ def load_setting(
 
     ``setting="noisy_expert"`` replaces the actions of checkpoint ``noisy_ckpt`` by
     uniform random actions (seeded), and flags those samples as corrupted (diagnostics
-    only; the learners never see the flags). ``with_next`` adds ``next_obs``, ``done`` and
-    ``is_init`` to every sample (DemoDICE). ``stack``: frames per state (1 for MinAtar).
+    only; the learners never see the flags). ``with_next`` adds ``next_obs`` and ``done`` to
+    every sample (DemoDICE). ``stack``: frames per state (1 for MinAtar).
 
     Raises:
         ValueError: on an unknown setting or a noisy checkpoint that is not supplementary.

@@ -177,7 +177,8 @@ def test_transitions_carry_next_stack_done_and_initial_flags(replay_dir):
     assert b["done"].tolist() == [0.0, 0.0, 1.0, 0.0, 1.0]
     assert b["is_init"].tolist() == [True, False, False, True, False]
     assert ds.initial_indices().tolist() == [0, 10, 26]
-    assert "next_obs" not in ReplayDataset([read_checkpoint(str(replay_dir), 49)]).__getitems__([0])
+    plain = ReplayDataset([read_checkpoint(str(replay_dir), 49)]).__getitems__([0, 9, 10])
+    assert "next_obs" not in plain and plain["is_init"].tolist() == [True, False, True]  # episode pooling reads it
 
 
 def test_every_method_builds_its_callback(replay_dir):
