@@ -10,7 +10,9 @@ reading). Not part of the recipe; kept so the numbers can be rerun:
 Output of the first command (2026-12-18 03:27–03:40 UTC, one thread beside two other jobs):
 ``weights_full_replay_2026-12-18.txt``; its weight metrics equal those of the grid's ``iswbc_xfit`` runs of the same
 seeds. Output of the Asterix command with ``factorised@marginal_power=1`` then the default, seed 0
-(2026-12-18 06:27–06:39 UTC, beside two grid processes): ``weights_full_replay_asterix_2026-12-18.txt``.
+(2026-12-18 06:27–06:39 UTC, beside two grid processes), then with the state ratio pooled over episodes,
+``...@pool_episodes=1@pool_stat=median`` and ``...@pool_episodes=1`` (06:57–07:07 UTC):
+``weights_full_replay_asterix_2026-12-18.txt``.
 """
 
 import sys
