@@ -2,6 +2,7 @@ suite: minatar
 games:
 - space_invaders
 - breakout
+- asterix
 settings:
 - full_replay
 - noisy_expert
@@ -32,7 +33,7 @@ accelerator: auto
 num_workers: 0
 progress_bar: false
 estimator: factorised
-out: runs/minatar_bench
+out: runs/minatar_bench3
 jobs: 1
 progress: false
 verbose: false
