@@ -1,0 +1,139 @@
+"""The robustness suite: its corrupted digits, checked cell by cell, and the suite run tiny."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("sklearn")
+from sklearn.datasets import load_digits  # noqa: E402
+from sklearn.linear_model import LogisticRegression  # noqa: E402
+
+from recipes.robustness.corruptions import KINDS, _split, make, parse, shift_score  # noqa: E402
+
+CELLS = ["symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
+         "covariate@100"]  # fmt: skip
+
+
+def _pixels() -> tuple[np.ndarray, np.ndarray]:
+    d = load_digits()
+    return (d.data / 16.0).astype(np.float32), d.target.astype(np.int64)
+
+
+@pytest.mark.parametrize("spec", CELLS)
+def test_every_cell_has_the_shapes_and_types_of_the_digits_data(spec: str) -> None:
+    d = make(spec, seed=0)
+    n_s = len(d.supplementary["action"])
+    assert d.trusted["obs"].shape == (100, 64) and d.supplementary["obs"].shape == (n_s, 64)
+    assert d.test["obs"].shape == (539, 64) and n_s == 1797 - 539 - 100
+    for part in (d.trusted, d.supplementary, d.test):
+        assert part["obs"].dtype == torch.float32 and part["action"].dtype == torch.int64
+        assert int(part["action"].min()) >= 0 and int(part["action"].max()) <= 9
+    assert d.is_corrupted.dtype == torch.bool and d.is_corrupted.shape == (n_s,)
+    assert d.clean_action.shape == (n_s,)
+
+
+@pytest.mark.parametrize("spec", CELLS)
+def test_every_cell_is_a_function_of_its_seed(spec: str) -> None:
+    a, b, c = make(spec, 3), make(spec, 3), make(spec, 4)
+    for key in ("obs", "action"):
+        assert torch.equal(a.supplementary[key], b.supplementary[key]) and torch.equal(a.trusted[key], b.trusted[key])
+    assert torch.equal(a.is_corrupted, b.is_corrupted)
+    assert not torch.equal(a.trusted["obs"], c.trusted["obs"])
+
+
+@pytest.mark.parametrize("kind", ["symmetric", "pairflip"])
+def test_symmetric_and_pairflip_corrupt_exactly_the_flagged_labels_at_the_rate(kind: str) -> None:
+    d = make(f"{kind}:0.4@100", seed=1)
+    bad, y, clean = d.is_corrupted, d.supplementary["action"], d.clean_action
+    assert int(bad.sum()) == round(0.4 * len(bad))
+    assert (y[bad] != clean[bad]).all() and (y[~bad] == clean[~bad]).all()
+    if kind == "pairflip":
+        assert (y[bad] == (clean[bad] + 1) % 10).all()
+
+
+def test_the_split_is_the_digits_recipes() -> None:
+    """Same permutation as ``recipes.digits.run.make_data``: its trusted rows are this suite's."""
+    x, y = _pixels()
+    rng = np.random.default_rng(5)
+    perm = rng.permutation(len(x))
+    test, train, _ = _split(5)
+    assert (test == perm[:539]).all() and (train == perm[539:]).all()
+    d = make("symmetric:0.4@100", 5)
+    assert torch.equal(d.trusted["obs"], torch.as_tensor(x[train[:100]]))
+
+
+def test_concentrated_noise_touches_two_classes_only() -> None:
+    d = make("concentrated:0.6@100", seed=2)
+    bad, y, clean = d.is_corrupted, d.supplementary["action"], d.clean_action
+    pair = sorted(set(clean[bad].tolist()))
+    assert len(pair) == 2 and sorted(set(y[bad].tolist())) == pair
+    assert (y[bad] != clean[bad]).all() and (y[~bad] == clean[~bad]).all()
+    for a in pair:  # the rate holds within each of the two classes
+        assert int(bad[clean == a].sum()) == round(0.6 * int((clean == a).sum()))
+
+
+def test_instance_noise_flips_exactly_where_the_weak_classifier_errs() -> None:
+    x, y = _pixels()
+    _, train, rng = _split(0)
+    fit = rng.choice(len(train), size=40, replace=False)
+    weak = LogisticRegression(max_iter=2000).fit(x[train[fit]], y[train[fit]])
+    pred = weak.predict(x[train[100:]])
+    d = make("instance@100", seed=0)
+    assert (d.supplementary["action"].numpy() == pred).all()
+    assert (d.is_corrupted.numpy() == (pred != y[train[100:]])).all()
+    assert (d.clean_action.numpy() == y[train[100:]]).all()
+    assert 0.15 < d.noise_rate < 0.35
+
+
+def test_ood_rows_are_not_digits_and_are_flagged() -> None:
+    x, _ = _pixels()
+    d = make("ood:0.3@100", seed=0)
+    bad = d.is_corrupted
+    assert int(bad.sum()) == round(0.3 * len(bad))
+    assert (d.clean_action[bad] == -1).all() and (d.clean_action[~bad] >= 0).all()
+    digits = {row.tobytes() for row in x}
+    rows = d.supplementary["obs"].numpy()
+    assert all(r.tobytes() not in digits for r in rows[bad.numpy()])
+    assert all(r.tobytes() in digits for r in rows[~bad.numpy()])
+    # half noise (values off the 1/16 grid), half a digit's own pixels permuted (on the grid)
+    on_grid = np.isclose(rows[bad.numpy()] * 16, np.round(rows[bad.numpy()] * 16)).all(1)
+    assert abs(int(on_grid.sum()) - int(bad.sum()) // 2) <= 1
+
+
+def test_covariate_shift_has_clean_labels_and_its_known_ratio() -> None:
+    x, y = _pixels()
+    _, train, _ = _split(0)
+    d = make("covariate@100", seed=0, fresh=0.2, sharpness=2.0)
+    assert not d.is_corrupted.any() and d.true_ratio is not None
+    pop = x[train]
+    index = {r.tobytes(): i for i, r in enumerate(pop)}
+    union = torch.cat([d.trusted["obs"], d.supplementary["obs"]]).numpy()
+    rows = np.array([index[r.tobytes()] for r in union])  # every row is a training-split row
+    assert (torch.cat([d.trusted["action"], d.supplementary["action"]]).numpy() == y[train][rows]).all()
+    q = 1 / (1 + np.exp(-2.0 * shift_score(pop, pop)))
+    d_e, p = q / q.sum(), np.full(len(pop), 1 / len(pop))
+    d_u = (100 * d_e + 1158 * (0.8 * p + 0.2 * d_e)) / 1258
+    assert np.allclose(d.true_ratio.numpy(), (d_e / d_u)[rows], rtol=1e-5)
+    # the trusted rows lean to the high end of s(x), the supplementary ones much less
+    s = shift_score(pop, pop)[rows]
+    assert s[:100].mean() > s[100:].mean() + 0.3
+    assert float(d.true_ratio[:100].mean()) > float(d.true_ratio[100:].mean())
+    # the test split is reweighted to d_E: its weight is q on each test row
+    assert d.test["weight"].shape == (539,) and float(d.test["weight"].min()) > 0
+
+
+def test_trusted_sizes_10_100_1000_fit_and_the_rest_is_refused() -> None:
+    for n in (10, 100, 1000):
+        d = make(f"symmetric:0.4@{n}", 0)
+        assert len(d.trusted["action"]) == n and len(d.supplementary["action"]) == 1258 - n
+    with pytest.raises(ValueError, match="trusted size should be in"):
+        parse("symmetric:0.4@1258")
+    with pytest.raises(ValueError, match="kind should be one of"):
+        parse("gaussian:0.1@100")
+    with pytest.raises(ValueError, match="noise rate should be in"):
+        parse("symmetric:1.5@100")
+    with pytest.raises(ValueError, match="takes no rate"):
+        parse("instance:0.2@100")
+    assert parse("pairflip") == ("pairflip", 0.45, 100) and set(KINDS) >= {"covariate", "ood"}
