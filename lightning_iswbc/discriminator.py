@@ -15,29 +15,20 @@ label) to one logit per sample, high for trusted ("expert") samples
 
 Gradient penalties act on the head's input ``z = concat(encode(x), embed(y))``.
 
-:class:`InSampleDiscriminator` is the paper's estimator as a component: one such network, its
-optimiser, the step with the gradient penalty, the DDP gradient all-reduce and the state.
-``DiscriminatorCallback(estimator="paper")`` and ``DemoDICECallback`` (its cost network) compose it.
+The paper's estimator fits one such network in sample:
+:class:`~lightning_iswbc.estimators.PaperDiscriminator`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
-from typing import Any, Literal
+from collections.abc import Sequence
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
-from lightning_iswbc.functional.losses import (
-    discriminator_accuracy,
-    discriminator_loss,
-    gradient_penalty_interpolates,
-    gradient_penalty_points,
-)
-
 __all__ = [
     "Discriminator",
-    "InSampleDiscriminator",
     "IdentityEmbedding",
     "OneHotEmbedding",
     "RandomProjectionEmbedding",
@@ -216,125 +207,13 @@ Penalty = Literal["interpolates", "points"]
 
 
 def check_penalty(gradient_penalty: str | None, gp_coef: float, gp_every: int) -> None:
-    """Raise on a gradient-penalty configuration :class:`InSampleDiscriminator` cannot run (the
-    callbacks call it at construction, before the discriminator is built at setup)."""
+    """Raise on a gradient-penalty configuration the paper's discriminator cannot run."""
     if gradient_penalty not in (None, "interpolates", "points"):
         raise ValueError(f"`gradient_penalty` should be 'interpolates', 'points' or None, got {gradient_penalty!r}")
     if gp_coef < 0:
         raise ValueError(f"`gp_coef` should be >= 0, got {gp_coef}")
     if gp_every < 1:
         raise ValueError(f"`gp_every` should be >= 1, got {gp_every}")
-
-
-class InSampleDiscriminator:
-    """The paper's discriminator estimator, fitted in sample: it owns a :class:`Discriminator`, its
-    optimiser, the step (logistic loss, expert = 1, union = 0, with an optional gradient penalty),
-    the DDP gradient all-reduce and the state. The weighting callbacks compose it; they encode the
-    inputs (``pl_module.features`` under a shared backbone) and draw the batches.
-
-    Args:
-        network: the discriminator.
-        optimizer_class, optimizer_kwargs: its optimiser (default Adam, lr 3e-4).
-        gradient_penalty: ``"interpolates"`` (the published code), ``"points"`` (the paper's
-            formula) or ``None``.
-        gp_coef: the penalty's coefficient.
-        gp_every: apply the penalty on every this-many-th step only, its coefficient multiplied by
-            ``gp_every`` (lazy regularisation).
-        generator: ``generator(step)`` gives the ``torch.Generator`` of step ``step``'s penalty
-            draws (a pure function of the step, so a resumed run draws the same).
-        all_reduce_grads: averages gradients across DDP ranks (``None``: one process).
-
-    Example:
-        >>> disc = InSampleDiscriminator(Discriminator(3, IdentityEmbedding(2), hidden_sizes=(8,)),
-        ...                              gradient_penalty="interpolates")
-        >>> logits = disc.step(torch.randn(4, 3), torch.randn(4, 2), torch.randn(4, 3), torch.randn(4, 2))
-        >>> logits.shape, disc.num_steps, sorted(disc.last_metrics)
-        (torch.Size([4]), 1, ['disc/acc_expert', 'disc/acc_union', 'disc/loss'])
-    """
-
-    def __init__(
-        self,
-        network: Discriminator,
-        *,
-        optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        gradient_penalty: Penalty | None = None,
-        gp_coef: float = 1.0,
-        gp_every: int = 1,
-        generator: Callable[[int], torch.Generator] | None = None,
-        all_reduce_grads: Callable[[Iterable[nn.Parameter]], None] | None = None,
-    ) -> None:
-        check_penalty(gradient_penalty, gp_coef, gp_every)
-        self.network = network
-        kwargs = {"lr": 3e-4} if optimizer_kwargs is None else dict(optimizer_kwargs)
-        self.optimizer = optimizer_class(network.parameters(), **kwargs)
-        self.gradient_penalty: Penalty | None = gradient_penalty
-        self.gp_coef, self.gp_every = gp_coef, gp_every
-        self._generator = generator if generator is not None else (lambda step: torch.Generator().manual_seed(step))
-        self._all_reduce = all_reduce_grads
-        self.num_steps = 0
-        self.last_metrics: dict[str, Tensor] = {}
-
-    @classmethod
-    def build(
-        cls, input_dim: int, target_embedding: TargetEmbedding, *, hidden_sizes: Sequence[int] = (256, 256),
-        seed: int = 0, **kwargs: Any,
-    ) -> InSampleDiscriminator:  # fmt: skip
-        """A :class:`Discriminator` initialised from ``seed`` alone (so every DDP rank and every rerun
-        starts from the same network; the global RNG is left as it was), wrapped with ``kwargs``."""
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            network = Discriminator(input_dim, target_embedding, hidden_sizes=hidden_sizes)
-        return cls(network, **kwargs)
-
-    def to(self, device: torch.device | str) -> InSampleDiscriminator:
-        self.network.to(device)
-        return self
-
-    def logits(self, x: Tensor, y: Tensor) -> Tensor:
-        """Logits ``[n]`` of encoded inputs ``x`` and targets ``y``."""
-        return self.network(x, y)
-
-    def step(self, x_expert: Tensor, y_expert: Tensor, x_union: Tensor, y_union: Tensor) -> Tensor:
-        """One optimiser step on an expert batch (label 1) and a union batch (label 0); returns the
-        union batch's logits before the update (detached). Raises on a non-finite loss."""
-        disc = self.network
-        g = self._generator(self.num_steps)
-        with torch.enable_grad():
-            ze, zu = disc.head_input(x_expert, y_expert), disc.head_input(x_union, y_union)
-            le, lu = disc.head(ze), disc.head(zu)
-            loss = discriminator_loss(le, lu)
-            total = loss
-            coef = self.gp_coef * self.gp_every if self.num_steps % self.gp_every == 0 else 0.0
-            if self.gradient_penalty == "interpolates" and coef > 0:
-                total = total + coef * gradient_penalty_interpolates(disc.head, ze, zu, generator=g)
-            elif self.gradient_penalty == "points" and coef > 0:
-                total = total + coef * gradient_penalty_points(disc.head, torch.cat([ze, zu]))
-            self.optimizer.zero_grad(set_to_none=True)
-            total.backward()
-        if not torch.isfinite(total):
-            raise FloatingPointError(
-                f"the discriminator loss became {total.item()}: check the inputs for NaN/inf, or lower "
-                "the discriminator's learning rate"
-            )
-        if self._all_reduce is not None:
-            self._all_reduce(disc.parameters())
-        self.optimizer.step()
-        self.num_steps += 1
-        acc_e, acc_u = discriminator_accuracy(le.detach(), lu.detach())
-        self.last_metrics = {"disc/loss": loss.detach(), "disc/acc_expert": acc_e, "disc/acc_union": acc_u}
-        return lu.detach()
-
-    def state_dict(self) -> dict[str, Any]:
-        """The network's and the optimiser's state and the step count (keys ``discriminator``,
-        ``optimizer``, ``num_disc_steps``, as the callbacks' checkpoints have always had them)."""
-        return {"discriminator": self.network.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "num_disc_steps": self.num_steps}  # fmt: skip
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.network.load_state_dict(state["discriminator"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.num_steps = int(state["num_disc_steps"])
 
 
 def _one_hot(y: Tensor, num_classes: int) -> Tensor:

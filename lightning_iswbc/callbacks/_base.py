@@ -1,30 +1,41 @@
 """Machinery shared by the weighting callbacks (ISW-BC, DemoDICE, DWBC).
 
-A weighting callback owns an expert data source and the union, puts a gradient-free
+A weighting callback owns the trusted ("expert") set and the union, puts a gradient-free
 ``weight`` into each union batch (or pushes weights to an :class:`ImportanceWeightedSampler`),
-and logs weight metrics every epoch. Subclasses supply the weighting rule; this class keeps
-everything that must be the same for all of them: expert batches, DDP, metrics, resume.
+and logs weight metrics every epoch. Its rule (an estimator, DemoDICE, DWBC) is a component
+fitted in a :class:`~lightning_iswbc.estimators.FitContext` that this class builds from the
+Trainer: rank, world size, device and, under a shared backbone, the learner's features.
+
+Extension points (a new weighting rule is a subclass that implements the first two):
+
+- :meth:`WeightingCallback.batch_weights`: the weights of one training batch;
+- :meth:`WeightingCallback.build`: build the rule's networks for the data (at setup, before a
+  checkpoint's state is applied);
+- :meth:`WeightingCallback.weights_epoch_end`: refresh the union weights at an epoch's end;
+- :meth:`WeightingCallback.rule_state` / :meth:`WeightingCallback.load_rule_state`: the rule's
+  part of a checkpoint;
+- helpers: :meth:`WeightingCallback.context`, :meth:`WeightingCallback.set_union_weights`,
+  :attr:`WeightingCallback.weights`, :meth:`WeightingCallback.weight_metrics`.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
-from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
-from torchmetrics.functional.classification import binary_auroc
 from typing_extensions import override
 
 from lightning_iswbc.data import TensorDictDataset, UnionDataset, fetch_batch, tensor_bytes
-from lightning_iswbc.discriminator import TargetEmbedding, make_target_embedding
-from lightning_iswbc.functional.weights import effective_sample_size, rank_auc
+from lightning_iswbc.discriminator import TargetEmbedding
+from lightning_iswbc.estimators.base import FitContext, resolve_target_embedding
+from lightning_iswbc.fit import warn_if_swapped, weight_metrics
+from lightning_iswbc.module import HasFeatures, require_method
 from lightning_iswbc.sampler import ImportanceWeightedSampler
 
 __all__ = ["WeightingCallback"]
@@ -97,26 +108,28 @@ ApplyMode = Literal["loss", "sampler"]
 
 
 class WeightingCallback(Callback):
-    """Base class: expert source, union, batch weights, sampler updates, metrics, DDP.
-
-    A weighting rule is a thin subclass: it builds its networks in ``setup`` (the estimators it
-    composes, e.g. :class:`~lightning_iswbc.InSampleDiscriminator`) and then calls
-    :meth:`_apply_pending_state`, implements :meth:`batch_weights` (and, if it keeps a weight per
-    union sample, :meth:`weights_epoch_end`), and ``state_dict`` / ``_load`` around
-    :meth:`_base_state` / :meth:`_load_base_state`.
+    """Base class: trusted set, union, batch weights, sampler updates, metrics, DDP, resume.
 
     Args:
         expert: trusted samples (a dict of tensors or a map-style dataset of dicts).
         union: the union dataset the learner trains on (from :func:`make_union`).
         input_key: batch key of the input ``x`` (state, image, features).
         target_key: batch key of the target ``y`` (action, label).
-        batch_size: expert (and union) samples per weighting-network step.
-        sampler: when given, weights are applied by resampling: the callback pushes the
-            union weights to this sampler and every batch gets weight 1. Otherwise they
-            are applied by loss weighting (``batch["weight"]``).
-        seed: seed of the callback's own draws (expert batches, penalties, init).
+        target_embedding: ``"identity"`` (continuous targets), ``"onehot"``, ``"random_projection"``
+            (class labels or discrete actions; the number of classes is inferred from the union) or a
+            :class:`~lightning_iswbc.TargetEmbedding` module (e.g. ``OneHotEmbedding(num_classes)``).
+        shared_backbone: the rule's networks see ``pl_module.features(x)`` with the gradient stopped
+            instead of ``x`` (the paper's Atari discriminator); they never train the backbone.
+        sampler: when given, weights are applied by resampling: the callback pushes the union
+            weights to this sampler and every batch gets weight 1. Otherwise they are applied by
+            loss weighting (``batch["weight"]``).
+        seed: seed of the rule's initialisation and of every draw.
         name: tells two instances of the same callback apart in checkpoints.
+        inference_batch_size: batch size of the passes over the whole union.
     """
+
+    #: Build the rule in ``on_train_start`` instead of ``setup`` (when it needs the module on its device).
+    build_on_train_start: bool = False
 
     def __init__(
         self,
@@ -125,10 +138,12 @@ class WeightingCallback(Callback):
         *,
         input_key: str = "obs",
         target_key: str = "action",
-        batch_size: int = 256,
+        target_embedding: str | TargetEmbedding = "identity",
+        shared_backbone: bool = False,
         sampler: ImportanceWeightedSampler | None = None,
         seed: int = 0,
         name: str = "",
+        inference_batch_size: int = 4096,
     ) -> None:
         if not isinstance(union, UnionDataset):
             raise TypeError(
@@ -137,30 +152,34 @@ class WeightingCallback(Callback):
         self.expert = TensorDictDataset(expert) if isinstance(expert, Mapping) else expert
         if len(self.expert) == 0:  # type: ignore[arg-type]
             raise ValueError("the expert dataset is empty: ISW-BC needs at least one trusted sample")
-        if batch_size < 1:
-            raise ValueError(f"`batch_size` should be >= 1, got {batch_size}")
         if sampler is not None and len(sampler.weights) != len(union):
             raise ValueError(
                 f"the sampler has {len(sampler.weights)} weights but the union has {len(union)} samples; "
                 "build it as ImportanceWeightedSampler(torch.ones(len(union)), num_samples=...)"
             )
+        if inference_batch_size < 1:
+            raise ValueError(f"`inference_batch_size` should be >= 1, got {inference_batch_size}")
+        if not isinstance(target_embedding, (str, TargetEmbedding)):
+            raise TypeError(f"`target_embedding` should be a name or a TargetEmbedding, got {type(target_embedding).__name__}")
         sample = self.expert[0]
         for key in (input_key, target_key):
             if key not in sample:
                 raise KeyError(f"expert samples have no key {key!r} (keys: {sorted(sample)}); set `input_key`/`target_key`")
         self.input_key, self.target_key = input_key, target_key
-        self.shared_backbone = False  # subclasses that read the learner's features set it
+        self.target_embedding = target_embedding
+        self.shared_backbone = shared_backbone
         self.union = union
-        self.batch_size = batch_size
         self.sampler = sampler
         self.seed = seed
         self.name = name
+        self.inference_batch_size = inference_batch_size
         self._weights: Tensor | None = None  # [len(union)] on the root device, or None
         self._device = torch.device("cpu")
         self._world_size = 1
         self._rank = 0
-        # The subclass's weighting networks are built once the module is known (_apply_pending_state
-        # then sets _built); a checkpoint restored before then waits in _pending_state.
+        self._embedding: TargetEmbedding | None = None
+        # The rule's networks are built at setup (then _built); a checkpoint restored before then
+        # waits in _pending_state.
         self._built = False
         self._pending_state: dict[str, Any] | None = None
         # Checked once per fit: the loader draws from `sampler`; training_step reads the weight.
@@ -169,27 +188,11 @@ class WeightingCallback(Callback):
         self._attached = False
         self._fingerprint: dict[str, Any] | None = None
         self._swap_warned = False  # the swapped-arguments warning, at most once per fit
+        self._ctx: FitContext | None = None
 
     @property
     def state_key(self) -> str:
         return self._generate_state_key(input_key=self.input_key, target_key=self.target_key, name=self.name)
-
-    @override
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if not self._built:  # the networks do not exist yet: apply once they do
-            self._pending_state = state_dict
-        else:
-            self._load(state_dict)
-
-    def _apply_pending_state(self) -> None:
-        """Call once the networks and their optimisers exist."""
-        self._built = True
-        if self._pending_state is not None:
-            self._load(self._pending_state)
-            self._pending_state = None
-
-    def _load(self, state: dict[str, Any]) -> None:
-        raise NotImplementedError
 
     @property
     def apply(self) -> ApplyMode:
@@ -201,6 +204,78 @@ class WeightingCallback(Callback):
         """The current weight of every union sample (CPU, float), or ``None`` before any."""
         return None if self._weights is None else self._weights.detach().cpu()
 
+    # ----------------------------------------------------------------- the rule's hooks
+    def build(self, ctx: FitContext) -> None:
+        """Build the rule's networks for ``ctx``'s data (at setup, before a checkpoint's state is
+        applied; default: nothing)."""
+
+    def batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
+        """The weights of this training batch (one per sample), before ``training_step``; ``index`` is
+        the batch's union positions. A rule may extend the batch in place (DWBC appends trusted
+        samples) and then returns one weight per sample of the extended batch. Under ``sampler=`` the
+        batch gets weight 1 instead (the draws applied them). Every weighting rule implements this."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement batch_weights")
+
+    def weights_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """At each training epoch's end, before the ``weights/...`` metrics are logged: refresh the
+        union weights (:meth:`set_union_weights`) if the rule keeps any (default: nothing)."""
+
+    def rule_state(self) -> dict[str, Any]:
+        """The rule's part of a checkpoint (default: nothing)."""
+        return {}
+
+    def load_rule_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`rule_state` (called once :meth:`build` has run)."""
+
+    # ----------------------------------------------------------------- helpers for rules
+    def context(self, pl_module: pl.LightningModule | None = None, fit_index: int = 0) -> FitContext:
+        """A :class:`~lightning_iswbc.estimators.FitContext` for this process: the Trainer's device,
+        rank and world size, the fit's seed (``seed + 1000 · fit_index``; draws from ``seed``) and,
+        under ``shared_backbone``, ``pl_module.features`` with the gradient stopped as ``encode``."""
+        if self._embedding is None:
+            self._embedding = resolve_target_embedding(self.target_embedding, self.union, self.target_key, seed=self.seed)
+        encode = None
+        if self.shared_backbone:
+            assert pl_module is not None, "a shared backbone needs the module"
+
+            def encode(x: Tensor) -> Tensor:
+                with torch.no_grad():
+                    return pl_module.features(x).detach()  # type: ignore[operator]
+
+        return FitContext(self.union, expert=self.expert, input_key=self.input_key, target_key=self.target_key,
+                          target_embedding=self._embedding, encode=encode, device=self._device,
+                          seed=self.seed + 1000 * fit_index, draw_seed=self.seed, rank=self._rank,
+                          world_size=self._world_size, inference_batch_size=self.inference_batch_size)  # fmt: skip
+
+    def set_union_weights(self, w: Tensor, *, check_ranking: bool = False) -> None:
+        """Keep ``w`` as every union sample's weight (and push it to the sampler). ``check_ranking``:
+        ``w`` comes from a network just fitted in sample on :attr:`expert` (label 1) against the
+        union, so the union's own trusted part should rank high; once per fit, a warning says when
+        it ranks clearly below (the trusted and supplementary sets look swapped)."""
+        self._weights = w.detach().to(self._device)
+        if self.sampler is not None:
+            self.sampler.set_weights(self._weights.cpu())
+        if check_ranking and not self._swap_warned:
+            self._swap_warned = warn_if_swapped(self._weights.cpu(), self.union.is_expert, len(self.expert),  # type: ignore[arg-type]
+                                                type(self).__name__)  # fmt: skip
+
+    def weight_metrics(self) -> dict[str, float]:
+        """:func:`~lightning_iswbc.weight_metrics` of the current union weights; empty before the first
+        fit has any (raises on a callback never attached to a Trainer)."""
+        if self._weights is None:
+            if not self._attached:
+                raise RuntimeError(
+                    f"{type(self).__name__}.weight_metrics(): this callback has not been attached to a fit yet, "
+                    "so it has no weights; pass it to Trainer(callbacks=[...]) and call trainer.fit first"
+                )
+            return {}
+        return weight_metrics(self._weights, self.union.is_expert, self.union.is_corrupted)
+
+    @staticmethod
+    def log_due(trainer: pl.Trainer) -> bool:
+        """Whether this step's metrics would reach the logger (``Trainer(log_every_n_steps=...)``)."""
+        return trainer.global_step % max(1, int(getattr(trainer, "log_every_n_steps", 50))) == 0
+
     # ----------------------------------------------------------------- Lightning hooks
     @override
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
@@ -209,6 +284,21 @@ class WeightingCallback(Callback):
         self._device = trainer.strategy.root_device
         self._world_size = trainer.world_size
         self._rank = trainer.global_rank
+        if self.shared_backbone:
+            require_method(pl_module, HasFeatures, "shared_backbone=True")
+        self._ctx = self.context(pl_module)
+        if not self.build_on_train_start:
+            self._build_now()
+
+    def _build_now(self) -> None:
+        """:meth:`build`, then the checkpoint state that waited for it."""
+        assert self._ctx is not None
+        if not self._built:
+            self.build(self._ctx)
+            self._built = True
+        if self._pending_state is not None:
+            self._load(self._pending_state)
+            self._pending_state = None
 
     @override
     def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -239,6 +329,30 @@ class WeightingCallback(Callback):
                     "`sampler=ImportanceWeightedSampler(...)` to the callback and the DataLoader to apply them by resampling"
                 )
 
+    @override
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.weights_epoch_end(trainer, pl_module)
+        if self._weights is not None:
+            pl_module.log_dict(self.weight_metrics(), on_step=False, on_epoch=True, batch_size=1)
+
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {"weights": self.weights, "data": self._data_fingerprint(), **self.rule_state()}
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if not self._built:  # the networks do not exist yet: apply once they do
+            self._pending_state = state_dict
+        else:
+            self._load(state_dict)
+
+    def _load(self, state: dict[str, Any]) -> None:
+        self._check_data(state)
+        self.load_rule_state(state)
+        if state.get("weights") is not None:
+            self.set_union_weights(state["weights"])
+
+    # ----------------------------------------------------------------- checks
     def _put_weight(self, batch: dict[str, Any], w: Tensor) -> None:
         """``batch["weight"] = w``; on the first loss-weighted batch of a fit, wrapped so that
         :meth:`on_train_batch_end` can tell whether ``training_step`` read it."""
@@ -260,25 +374,6 @@ class WeightingCallback(Callback):
                 "without shuffle=True"
             )
 
-    @override
-    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.weights_epoch_end(trainer, pl_module)
-        if self._weights is not None:
-            pl_module.log_dict(self.weight_metrics(), on_step=False, on_epoch=True, batch_size=1)
-
-    # ----------------------------------------------------------------- the rule's hooks
-    def batch_weights(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: dict[str, Any], index: Tensor) -> Tensor:
-        """The weights of this training batch (one per sample), before ``training_step``; ``index`` is
-        the batch's union positions. A rule may extend the batch in place (DWBC appends expert samples)
-        and then returns one weight per sample of the extended batch. Under ``sampler=`` the batch gets
-        weight 1 instead (the draws applied them). Every weighting rule implements this."""
-        raise NotImplementedError
-
-    def weights_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        """At each training epoch's end, before the ``weights/...`` metrics are logged: refresh the
-        union weights (:meth:`_set_union_weights`) if the rule keeps any (default: nothing)."""
-
-    # ----------------------------------------------------------------- shared pieces
     def _check_batch(self, batch: Any) -> Tensor:
         if not isinstance(batch, dict):
             raise TypeError(
@@ -296,204 +391,6 @@ class WeightingCallback(Callback):
                 f"callback), got [{int(index.min())}, {int(index.max())}]: is the loader reading another dataset?"
             )
         return index
-
-    def _encode(self, pl_module: pl.LightningModule, x: Tensor) -> Tensor:
-        """``x``, or ``pl_module.features(x)`` with the gradient stopped under ``shared_backbone``:
-        the weighting networks never train the learner's backbone."""
-        if not self.shared_backbone:
-            return x
-        with torch.no_grad():
-            return pl_module.features(x).detach()  # type: ignore[operator]
-
-    def _encoded_dim(self, pl_module: pl.LightningModule) -> int:
-        """Features per sample that the weighting networks see: ``x`` flattened, or
-        ``pl_module.features(x)`` under ``shared_backbone``."""
-        x = torch.as_tensor(self.expert[0][self.input_key]).unsqueeze(0)
-        if self.shared_backbone:
-            with torch.no_grad():
-                x = pl_module.features(x.to(pl_module.device))  # type: ignore[operator]
-        return int(x.reshape(1, -1).shape[1])
-
-    @staticmethod
-    def _log_due(trainer: pl.Trainer) -> bool:
-        """Whether this step's metrics would reach the logger (``Trainer(log_every_n_steps=...)``):
-        step metrics are only computed and logged then, which keeps per-step overhead low."""
-        return trainer.global_step % max(1, int(getattr(trainer, "log_every_n_steps", 50))) == 0
-
-    def _make_target_embedding(
-        self, spec: str | TargetEmbedding, num_classes: int | None, embedding_dim: int | None
-    ) -> TargetEmbedding:
-        """The target embedding named by ``spec`` (a module is returned as is)."""
-        if not isinstance(spec, str):
-            return spec
-        y0 = torch.as_tensor(self.expert[0][self.target_key])
-        if spec == "identity" and not (y0.is_floating_point() or y0.is_complex()):
-            raise ValueError(
-                f"the targets `{self.target_key}` are integers ({y0.dtype}), class labels or discrete actions, but "
-                "target_embedding='identity' (the default) would feed them to the discriminator as one continuous "
-                "number; pass target_embedding='onehot' (or 'random_projection' for many classes). If they are "
-                "continuous values, store them as floats"
-            )
-        if spec != "identity" and y0.dim() > 0:
-            raise ValueError(
-                f"target_embedding={spec!r} needs class indices (one integer per sample), but `{self.target_key}` "
-                f"has per-sample shape {tuple(y0.shape)}; convert one-hot or probability labels with labels.argmax(-1)"
-            )
-        if spec != "identity" and num_classes is None:
-            num_classes = self._infer_num_classes()
-        dim = max(1, y0.numel()) if spec == "identity" else embedding_dim
-        return make_target_embedding(spec, dim=dim, num_classes=num_classes, seed=self.seed)
-
-    def _infer_num_classes(self) -> int:
-        """1 + the largest target in the union (one tensor op for tensor unions)."""
-        tensors = getattr(self.union, "tensors", None)
-        if tensors is not None:
-            y = tensors[self.target_key]
-        else:  # in chunks, whole batches at a time where the union can
-            n = len(self.union)
-            y = torch.cat([torch.as_tensor(fetch_batch(self.union, torch.arange(lo, min(n, lo + 65536)))[self.target_key])
-                           for lo in range(0, n, 65536)])  # fmt: skip
-        bad = ~torch.isfinite(y.double()) | (y.double() < 0) | (y.double() != y.double().round())
-        if bool(bad.any()):
-            i = int(bad.reshape(-1).nonzero()[0])
-            raise ValueError(
-                f"class labels `{self.target_key}` should be non-negative integers, but union sample {i} has "
-                f"{y.reshape(-1)[i].item()}: drop or fix that sample (or pass `num_classes` and integer labels)"
-            )
-        return int(y.max()) + 1
-
-    def _step_generator(self, *tags: int) -> torch.Generator:
-        """A generator that is a pure function of (seed, rank, tags): resume needs no RNG state."""
-        state = np.random.SeedSequence([self.seed, self._rank, *tags]).generate_state(2, dtype=np.uint32)
-        return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
-
-    def _draw(self, dataset: Dataset[Any], n: int, g: torch.Generator) -> dict[str, Any]:
-        idx = torch.randint(len(dataset), (n,), generator=g)  # type: ignore[arg-type]
-        return self._to_device(fetch_batch(dataset, idx))
-
-    def _to_device(self, batch: dict[str, Any]) -> dict[str, Any]:
-        return {k: v.to(self._device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
-
-    def _all_reduce_grads(self, params: Iterable[torch.nn.Parameter]) -> None:
-        """Average gradients across DDP ranks so every rank's network stays identical."""
-        if self._world_size == 1:
-            return
-        grads = [p.grad for p in params if p.grad is not None]
-        flat = torch.cat([g.flatten() for g in grads])
-        torch.distributed.all_reduce(flat)
-        flat /= self._world_size
-        offset = 0
-        for g in grads:
-            g.copy_(flat[offset : offset + g.numel()].view_as(g))
-            offset += g.numel()
-
-    def _over_union(self, fn: Callable[[dict[str, Any]], Tensor], chunk: int, width: int = 1) -> Tensor:
-        """``fn`` on every union sample in batches; under DDP each rank does a contiguous
-        shard and the shards are all-gathered, so every rank ends with the same tensor.
-        ``fn`` gives ``width`` values per sample: the result is ``[n]`` (width 1) or ``[n, width]``."""
-        n = len(self.union)
-        per_rank = -(-n // self._world_size)
-        start, stop = self._rank * per_rank, min(n, (self._rank + 1) * per_rank)
-        parts = [torch.empty(0, width, device=self._device)]
-        with torch.no_grad():
-            for lo in range(start, stop, chunk):
-                idx = torch.arange(lo, min(stop, lo + chunk))
-                parts.append(fn(self._to_device(fetch_batch(self.union, idx))).float().reshape(len(idx), width))
-        mine = torch.cat(parts)
-        if self._world_size > 1:
-            padded = torch.zeros(per_rank, width, device=self._device)
-            padded[: len(mine)] = mine
-            gathered = [torch.empty_like(padded) for _ in range(self._world_size)]
-            torch.distributed.all_gather(gathered, padded)
-            mine = torch.cat(gathered)[:n]
-        return mine.squeeze(1) if width == 1 else mine
-
-    def _set_union_weights(self, w: Tensor, *, check_ranking: bool = False) -> None:
-        """Keep ``w`` as every union sample's weight. ``check_ranking``: ``w`` comes from a network
-        just fitted in sample on :attr:`expert` (label 1) against the union, so the union's own
-        trusted part should rank high; see :meth:`_warn_if_trusted_ranked_low`."""
-        self._weights = w.detach().to(self._device)
-        if self.sampler is not None:
-            self.sampler.set_weights(self._weights.cpu())
-        if check_ranking and not self._swap_warned:
-            self._warn_if_trusted_ranked_low()
-
-    # A ranking this far below chance (AUC < 0.4, z < -3) is neither noise (chance stays within
-    # |z| ~ 1) nor estimation error: fitted in sample, correct runs rank the trusted part far above
-    # (paper's discriminator 0.98-1.00 and DemoDICE 0.77-1.00 on MuJoCo with 50 trusted transitions,
-    # 1.00 on the vision stand-in, 0.65-0.86 on the digits job's data), swapped ones 0.13-0.39.
-    _SWAP_AUC, _SWAP_Z = 0.4, -3.0
-
-    def _warn_if_trusted_ranked_low(self) -> None:
-        """Warn (once per fit) when the weights rank the union's trusted part clearly *below* its
-        supplementary part. The network was fitted to score :attr:`expert` high, so that happens
-        when the union's trusted part is not that set: ``make_union(supplementary, trusted)``,
-        or the callback given the supplementary set as ``expert``."""
-        assert self._weights is not None
-        is_e = self.union.is_expert
-        if bool(is_e.all()):
-            return
-        auc, z = rank_auc(self._weights, is_e)
-        if not (auc < self._SWAP_AUC and z < self._SWAP_Z):
-            return
-        self._swap_warned = True
-        w = self._weights.detach().float().cpu()
-        n_e = len(self.expert)  # type: ignore[arg-type]
-        rank_zero_warn(
-            f"After fitting, {type(self).__name__}'s weights rank the union's trusted samples below its "
-            f"supplementary ones (AUC trusted vs supplementary {float(auc):.2f}, z = {float(z):.1f}; mean weight "
-            f"{float(w[is_e].mean()):.3g} on the union's {int(is_e.sum())} trusted samples, {float(w[~is_e].mean()):.3g} "
-            f"on its {int((~is_e).sum())} supplementary ones). The weighting network was fitted to score the callback's "
-            f"`expert` set ({n_e} samples) high, so the union's trusted part is probably not that set: the trusted and "
-            "supplementary sets look swapped. Build the union as make_union(trusted, supplementary) and pass the same "
-            "trusted set first to the callback: "
-            f"{type(self).__name__}(trusted, union, ...)",
-            category=UserWarning,
-        )
-
-    def weight_metrics(self) -> dict[str, float]:
-        """Metrics of the current union weights (``weights/...``); empty before the first fit
-        has any (raises on a callback never attached to a Trainer).
-
-        ``weights/ess`` is Kish's effective sample size as a fraction of the union size;
-        ``weights/auc_expert_vs_supplementary`` is how well the weights rank expert above
-        supplementary samples; with known corruption, ``weights/auc_clean_vs_corrupted`` is
-        how well they rank clean supplementary samples above corrupted ones.
-        """
-        if self._weights is None:
-            if not self._attached:
-                raise RuntimeError(
-                    f"{type(self).__name__}.weight_metrics(): this callback has not been attached to a fit yet, "
-                    "so it has no weights; pass it to Trainer(callbacks=[...]) and call trainer.fit first"
-                )
-            return {}
-        w = self._weights.detach().float().cpu()
-        is_e = self.union.is_expert
-        out = {
-            "weights/ess": float(effective_sample_size(w)) / len(w),
-            "weights/mean_expert": float(w[is_e].mean()),
-            "weights/max": float(w.max()),
-            "weights/frac_zero": float((w == 0).float().mean()),
-        }
-        if (~is_e).any():
-            out["weights/mean_supplementary"] = float(w[~is_e].mean())
-            out["weights/auc_expert_vs_supplementary"] = float(binary_auroc(w, is_e.long()))
-        bad = self.union.is_corrupted
-        if bad is not None:
-            supp = ~is_e
-            if bad[supp].any() and (~bad[supp]).any():
-                out["weights/mean_clean"] = float(w[supp & ~bad].mean())
-                out["weights/mean_corrupted"] = float(w[bad].mean())
-                out["weights/auc_clean_vs_corrupted"] = float(binary_auroc(w[supp], (~bad[supp]).long()))
-        return out
-
-    def _base_state(self) -> dict[str, Any]:
-        return {"weights": self.weights, "data": self._data_fingerprint()}
-
-    def _load_base_state(self, state: dict[str, Any]) -> None:
-        self._check_data(state)
-        if state.get("weights") is not None:
-            self._set_union_weights(state["weights"])
 
     def _data_fingerprint(self) -> dict[str, Any]:
         """Sizes and content hashes of the union and the trusted set (computed once)."""

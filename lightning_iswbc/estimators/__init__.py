@@ -1,0 +1,51 @@
+"""Ratio estimators: every one returns ``log d_E/d_U`` for each union sample.
+
+One module per family, each readable top to bottom:
+
+- :mod:`~lightning_iswbc.estimators.base`: the protocol (:class:`RatioEstimator`) and the context
+  a fit runs in (:class:`FitContext`, no Lightning);
+- :mod:`~lightning_iswbc.estimators.paper`: the paper's in-sample discriminator
+  (:class:`PaperDiscriminator`, ``"paper"``), the one that can step along with the learner;
+- :mod:`~lightning_iswbc.estimators.ensemble`: the fold machinery of the cross-fitted ones;
+- :mod:`~lightning_iswbc.estimators.crossfit`: the cross-fitted discriminator (``"crossfit"``)
+  and the conditional ratio (``"conditional"``);
+- :mod:`~lightning_iswbc.estimators.factorised`: classifier heads and the label-noise channel
+  (``"factorised"``);
+- :mod:`~lightning_iswbc.estimators.mixture`: the action-noise mixture (``"mixture"``);
+- :mod:`~lightning_iswbc.estimators.compose`: products and episode pooling;
+- :mod:`~lightning_iswbc.estimators.auto`: the default (``"auto"``);
+- :mod:`~lightning_iswbc.estimators.registry`: names and option strings (:func:`make_estimator`).
+"""
+
+from lightning_iswbc.estimators.auto import CONTINUOUS_DEFAULT, DISCRETE_DEFAULT, EPISODIC_DEFAULT, AutoEstimator
+from lightning_iswbc.estimators.base import FitContext, RatioEstimator
+from lightning_iswbc.estimators.compose import EpisodePooled, ProductRatio
+from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscriminator
+from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit
+from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
+from lightning_iswbc.estimators.mixture import MixtureActionRatio
+from lightning_iswbc.estimators.paper import PaperDiscriminator
+from lightning_iswbc.estimators.registry import ESTIMATORS, REGISTRY, make_estimator
+from lightning_iswbc.functional.channel import fit_label_channel
+
+__all__ = [
+    "CONTINUOUS_DEFAULT",
+    "DISCRETE_DEFAULT",
+    "EPISODIC_DEFAULT",
+    "ESTIMATORS",
+    "REGISTRY",
+    "AutoEstimator",
+    "ConditionalRatio",
+    "CrossFitDiscriminator",
+    "EnsembleMLP",
+    "EpisodePooled",
+    "FactorisedClassifierRatio",
+    "FitContext",
+    "FoldSplit",
+    "MixtureActionRatio",
+    "PaperDiscriminator",
+    "ProductRatio",
+    "RatioEstimator",
+    "fit_label_channel",
+    "make_estimator",
+]

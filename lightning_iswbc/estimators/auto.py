@@ -1,0 +1,78 @@
+"""``"auto"``: the library's default estimator, chosen from the data it is fitted on."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor
+
+from lightning_iswbc.data import has_field
+from lightning_iswbc.estimators.base import FitContext, RatioEstimator
+
+__all__ = ["CONTINUOUS_DEFAULT", "DISCRETE_DEFAULT", "EPISODIC_DEFAULT", "AutoEstimator"]
+
+#: What ``"auto"`` fits for discrete targets (labels, discrete actions): the factorised label-channel
+#: ratio. It assumes trusted and supplementary inputs share one distribution and that the noise
+#: depends on the label only.
+DISCRETE_DEFAULT = "factorised"
+#: What it fits for continuous targets whose union marks episode starts (``is_init``): the
+#: action-noise mixture with the outlier share chosen against its own noise, pooled over each
+#: episode as far as the episode weights stand out, towards the episode's median where the median
+#: stands for it, with small, quickly fitted heads. It models corruption as actions that do not
+#: depend on the state. Chosen on the MuJoCo recipe's calibration cells (``docs/decisions.md``).
+EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
+                    "@hidden_sizes=64x64@steps=300@refine_steps=500@batch_size=128@rounds=2@pool_stat=auto")
+#: What it fits for continuous targets without episode starts: the cross-fitted conditional ratio.
+CONTINUOUS_DEFAULT = "conditional"
+
+
+class AutoEstimator(RatioEstimator):
+    """The default: one of the estimators, picked by the data's kind when it is fitted.
+
+    Discrete targets (the context's target embedding has classes) get :data:`DISCRETE_DEFAULT`,
+    continuous targets with episode starts in the union (field ``is_init``) :data:`EPISODIC_DEFAULT`,
+    other continuous targets :data:`CONTINUOUS_DEFAULT`. The estimator it fitted is
+    :attr:`selected_`; the diagnostics are its own plus ``disc/selected/<name>`` = 1.
+
+    Example:
+        >>> AutoEstimator().name
+        'auto'
+    """
+
+    name = "auto"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.selected_: RatioEstimator | None = None
+
+    def choose(self, ctx: FitContext) -> str:
+        """The option string of the estimator this data gets."""
+        if ctx.num_classes is not None:
+            return DISCRETE_DEFAULT
+        return EPISODIC_DEFAULT if has_field(ctx.union, "is_init") else CONTINUOUS_DEFAULT
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        from lightning_iswbc.estimators.registry import make_estimator
+
+        spec = self.choose(ctx)
+        if self.selected_ is None or getattr(self, "_spec", None) != spec:
+            self.selected_, self._spec = make_estimator(spec), spec
+        log_w = self.selected_.fit(ctx)
+        self.diagnostics = {**self.selected_.diagnostics, f"disc/selected/{self.selected_.name}": 1.0}
+        self._fits += 1
+        return log_w
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        if self.selected_ is not None:
+            state |= {"selected": self._spec, "inner": self.selected_.state_dict()}
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        from lightning_iswbc.estimators.registry import make_estimator
+
+        super().load_state_dict(state)
+        if "selected" in state:
+            self._spec = state["selected"]
+            self.selected_ = make_estimator(self._spec)
+            self.selected_.load_state_dict(state["inner"])
