@@ -249,15 +249,23 @@ def make_union(
 
     Raises:
         ValueError: on an empty expert set, keys or per-sample shapes that differ
-            between the two sets, or a mis-sized ``is_corrupted``.
+            between the two sets, a mis-sized ``is_corrupted``, or a dataset that returns
+            float64 tensors (dicts of float64 tensors are converted to float32 with a warning).
 
     Example:
         >>> u = make_union({"x": torch.zeros(2, 3)}, {"x": torch.ones(4, 3)})
         >>> len(u), u.num_expert, u.__getitems__([1, 2])["is_expert"].tolist()
         (6, 2, [True, False])
     """
-    e = TensorDictDataset(expert) if isinstance(expert, Mapping) else expert
-    s = TensorDictDataset(supplementary) if isinstance(supplementary, Mapping) else supplementary
+    e = TensorDictDataset(_float32(expert, "expert")) if isinstance(expert, Mapping) else expert
+    s = TensorDictDataset(_float32(supplementary, "supplementary")) if isinstance(supplementary, Mapping) else supplementary
+    for name, ds in (("expert", e), ("supplementary", s)):
+        if not isinstance(ds, TensorDictDataset) and _length(ds, name):
+            doubles = [k for k, v in ds[0].items() if isinstance(v, Tensor) and v.dtype == torch.float64]
+            if doubles:
+                raise ValueError(f"the {name} dataset returns float64 tensors ({', '.join(doubles)}); a float32 module "
+                                 "would fail on them (mat1 and mat2 must have the same dtype). Return float32 from its "
+                                 "__getitem__ (tensor.float()), or pass a dict of tensors, which make_union converts")  # fmt: skip
     n_e, n_s = _length(e, "expert"), _length(s, "supplementary")
     if n_e > n_s:
         warnings.warn(
@@ -273,6 +281,15 @@ def make_union(
         return _TensorUnion(e, s, flags)
     # Large (e.g. memory-mapped) tensors are not copied into one: the union indexes both in place.
     return UnionDataset(e, s, flags)
+
+
+def _float32(data: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """``data`` with its float64 tensors as float32 (a float32 module cannot read float64), warning once."""
+    doubles = [k for k, v in data.items() if isinstance(v, Tensor) and v.dtype == torch.float64]
+    if doubles:
+        warnings.warn(f"make_union: the {name} data's {', '.join(doubles)} are float64; converted to float32, the "
+                      "dtype of torch's modules (convert them yourself to silence this)", UserWarning, stacklevel=3)  # fmt: skip
+    return {k: v.float() if k in doubles else v for k, v in data.items()}
 
 
 _CONCAT_BYTES = 1 << 30  # unions up to 1 GiB are stored concatenated (one index op per key)
