@@ -1,0 +1,1 @@
+"""The robustness suite: the library default against corruptions it was not tuned on (issue 32)."""

@@ -137,3 +137,54 @@ def test_trusted_sizes_10_100_1000_fit_and_the_rest_is_refused() -> None:
     with pytest.raises(ValueError, match="takes no rate"):
         parse("instance:0.2@100")
     assert parse("pairflip") == ("pairflip", 0.45, 100) and set(KINDS) >= {"covariate", "ood"}
+
+
+def test_weight_quality_reads_flat_weights_as_flat_however_they_rank() -> None:
+    """An AUC near 1 with nearly flat weights: mass on corrupted = their share, ESS 1."""
+    from recipes.robustness.report import weight_quality
+
+    is_trusted = np.r_[np.ones(10, bool), np.zeros(100, bool)]
+    bad = np.r_[np.zeros(70, bool), np.ones(30, bool)]
+    w = np.r_[np.ones(10), np.full(70, 1.001), np.full(30, 0.999)]
+    q = weight_quality(w, is_trusted, bad)
+    assert q["auc_clean_vs_corrupted"] == 1.0 and q["ess"] > 0.999
+    assert abs(q["mass_corrupted"] - 0.3) < 1e-3 and q["corrupted_share"] == 0.3
+    q = weight_quality(np.r_[np.ones(80), np.zeros(30)], is_trusted, bad)
+    assert q["mass_corrupted"] == 0.0 and abs(q["ess"] - 80 / 110) < 1e-9
+    ratio = np.linspace(0.1, 2, 110)
+    q = weight_quality(2 * ratio, is_trusted, bad, ratio)
+    assert q["spearman_true_ratio"] == pytest.approx(1.0) and q["trusted_w_over_true"] == pytest.approx(2.0)
+
+
+def test_suite_runs_tiny_writes_its_table_and_the_report_regenerates_from_run_files(tmp_path, capsys) -> None:  # noqa: ANN001
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("lightning_iswbc")
+    root = Path(__file__).parents[2]
+    out = tmp_path / "suite"
+    cmd = [sys.executable, "-m", "recipes.robustness", "--cells", "instance@100,covariate@100", "--seeds", "0,1",
+           "--methods", "bc,nbcu,iswbc", "--steps", "5", "--control", "",
+           "--default", "factorised@steps=5@refine_steps=5@rounds=1@folds=2@hidden_sizes=16", "--out", str(out)]  # fmt: skip
+    proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(root)}, capture_output=True, text=True, timeout=300,
+                          cwd=root)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(list((out / "runs").glob("*.json"))) == 12
+    md = (out / "results.md").read_text()
+    assert "| instance@100 | iswbc | 2 |" in md and "| covariate@100 | iswbc | 2 |" in md
+    assert "Worst cell against max(BC, NBCU)" in md and (out / "paired.png").stat().st_size > 0
+    csv_text = (out / "results.csv").read_text()
+    assert csv_text.count("\n") == 13 and "mass_corrupted" in csv_text and "spearman_true_ratio" in csv_text
+    # the table again from the run files alone, the CSV and Markdown gone
+    from recipes.robustness.run import main
+
+    (out / "results.md").unlink()
+    (out / "results.csv").unlink()
+    main(["--report-only", "--out", str(out), "--no-progress"])
+    assert (out / "results.md").read_text() == md and (out / "results.csv").read_text() == csv_text
+    # a finished run is not run again: the same command resumes with nothing to do
+    capsys.readouterr()
+    main(cmd[3:])
+    assert "0 runs to do, 12 done already" in capsys.readouterr().out

@@ -1,0 +1,3 @@
+from recipes.robustness.run import main
+
+main()

@@ -1,0 +1,116 @@
+"""Control data for the suite's weight-only cells: the MuJoCo recipe's settings, and a worse demonstrator.
+
+``ENV:SETTING[:SUBSAMPLE]`` cells, e.g. ``Hopper-v5:noisy_expert`` or ``Hopper-v5:worse:1``:
+
+- ``noisy_expert``, ``expert_random``: the MuJoCo recipe's (``recipes.mujoco.train.load_data``);
+- ``worse``: the supplementary data are 10 clean expert trajectories plus ``n_worse`` trajectories of
+  a weaker *deterministic* policy, recorded as it acted (its own states, its own actions; the
+  corrupted part), as in D4RL's medium-expert sets. The committed experts have no earlier
+  checkpoints, so the weaker policy is the expert with every weight array perturbed by a fixed
+  Gaussian draw, ``θ + σ · mean|θ| · G`` (σ = ``sigma``), the first draw (in a sequence seeded by the
+  cell's seed) whose return over two probe episodes is ``band`` (25-60%) of the expert's: a medium
+  policy, neither the expert nor one that falls at once (single draws at σ = 0.6 on Hopper scored
+  from 4 to 2900 against the expert's 2150).
+
+The trusted data are the first expert trajectory, every ``SUBSAMPLE``-th step (20 unless given: 50
+transitions; 1 is the paper's protocol), as in the MuJoCo recipe.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from torch import Tensor
+
+SETTINGS = ("noisy_expert", "expert_random", "worse")
+
+
+@dataclass(frozen=True)
+class ControlData:
+    """One weight-only cell's data (states normalised with the supplementary statistics).
+
+    Attributes:
+        trusted, supplementary: ``obs``, ``action`` (float32, actions in [-1, 1]), ``is_init`` and the rest
+            of the MuJoCo recipe's keys.
+        is_corrupted: bool per supplementary transition.
+        worse_return: ``worse``: the weaker policy's mean return over its recorded episodes (NaN otherwise).
+        expert_return: the committed expert's measured mean return.
+    """
+
+    trusted: dict[str, Tensor]
+    supplementary: dict[str, Tensor]
+    is_corrupted: Tensor
+    worse_return: float = float("nan")
+    expert_return: float = float("nan")
+
+
+def parse(spec: str) -> tuple[str, str, int]:
+    """``"Hopper-v5:worse:1"`` -> ``("Hopper-v5", "worse", 1)``.
+
+    Raises:
+        ValueError: an unknown setting or a subsample that is not a positive whole number.
+    """
+    env, _, rest = spec.partition(":")
+    setting, _, every = rest.partition(":")
+    if not env or setting not in SETTINGS:
+        raise ValueError(f"a control cell looks like Hopper-v5:noisy_expert[:SUBSAMPLE], SETTING one of {SETTINGS}; "
+                         f"got {spec!r}")  # fmt: skip
+    if every and not (every.isdigit() and int(every) > 0):
+        raise ValueError(f"a control cell's SUBSAMPLE is a positive whole number, got {every!r} in {spec!r}")
+    return env, setting, int(every or 20)
+
+
+def weaker(expert: Any, sigma: float, seed: int, draw: int = 0) -> Any:
+    """The expert with every weight array perturbed: ``θ + σ · mean|θ| · G``, G ~ N(0, 1) seeded by (seed, draw)."""
+    rng = np.random.default_rng([10_000 + seed, draw])
+    weak = copy.deepcopy(expert)
+    if hasattr(weak, "weight"):  # LinearExpert
+        weak.weight = weak.weight + sigma * np.abs(weak.weight).mean() * rng.standard_normal(weak.weight.shape)
+    else:  # MLPExpert
+        weak.weights = [w + sigma * np.abs(w).mean() * rng.standard_normal(w.shape) for w in weak.weights]
+    return weak
+
+
+def medium(env: str, expert: Any, sigma: float, seed: int, band: tuple[float, float] = (0.25, 0.6), tries: int = 30) -> Any:
+    """The first perturbed expert (:func:`weaker`, draws 0, 1, ...) scoring within ``band`` of the expert's return
+    (relative to the random policy's) over two probe episodes.
+
+    Raises:
+        RuntimeError: no draw in ``tries`` did (try another ``sigma``).
+    """
+    from recipes.mujoco.data import collect, returns
+
+    lo, hi = (expert.random_return + f * (expert.mean_return - expert.random_return) for f in band)
+    for draw in range(tries):
+        weak = weaker(expert, sigma, seed, draw)
+        if lo <= returns(collect(env, weak.act, 2, seed=30_000 + 100 * seed + draw)).mean() <= hi:
+            return weak
+    raise RuntimeError(f"no perturbation of the {env} expert at sigma={sigma} scored within {band} of it in {tries} draws")
+
+
+def load(spec: str, seed: int, *, sigma: float = 0.6, n_worse: int = 15) -> ControlData:
+    """The data of a control cell (see the module docstring), deterministic in ``(spec, seed)``."""
+    from recipes.mujoco.experts import ensure_minari, load_expert
+
+    env, setting, every = parse(spec)
+    expert = load_expert(env)
+    if setting != "worse":
+        from recipes.mujoco.train import Config, load_data
+
+        d = load_data(Config(env=env, setting=setting, seed=seed, subsample=every))
+        return ControlData(d.expert, d.supplementary, d.is_corrupted, expert_return=expert.mean_return)
+    from recipes.mujoco.data import collect, load_minari, make_own, returns
+
+    eid, _ = ensure_minari(env)
+    source = load_minari(eid)
+    weak = collect(env, medium(env, expert, sigma, seed).act, n_worse, seed=20_000 + 100 * seed)
+    supp, row = [], 0
+    for t in [*source[1:11], *weak]:
+        supp.append({**t, "row": np.arange(row, row + len(t["reward"]))})
+        row += len(t["reward"])
+    corrupted = np.concatenate([np.full(len(t["reward"]), i >= 10) for i, t in enumerate(supp)])
+    d = make_own(source[:1], supp, corrupted, subsample=every)
+    return ControlData(d.expert, d.supplementary, d.is_corrupted, float(returns(weak).mean()), expert.mean_return)

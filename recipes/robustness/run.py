@@ -1,0 +1,303 @@
+"""The robustness suite: the library's default weighting on corruptions nobody tuned it on.
+
+Two kinds of cells:
+
+- **trained** (digits, ``recipes/robustness/corruptions.py``): symmetric, pair-flip, two-class,
+  instance-dependent noise, out-of-distribution rows, covariate shift with its true ratio known,
+  10 / 100 / 1000 trusted samples. Each cell trains the digits recipe's learner (its ``Classifier``,
+  MLP 64-256-256-10, Adam 1e-3, batch 64) on five data selections: ``bc`` (trusted only), ``nbcu``
+  (the union, weight 1), ``iswbc`` (the union weighted by ``DiscriminatorCallback`` with the
+  library's default estimator, ``estimator="auto"``), ``iswbc_paper`` (the same with the paper's
+  in-sample discriminator on [pixels, one-hot label], fitted before training) and ``oracle``
+  (trusted + the clean supplementary rows; it alone reads the corruption flags). Both ISW-BC
+  methods post-process their weights alike (capped at ``clip_max``, under ``delta`` dropped).
+- **weight-only** (MuJoCo, ``recipes/robustness/control.py``), where training to a return costs
+  too much here: each estimator's weights from ``fit_weights`` and their quality alone (ESS, the
+  weight mass on corrupted samples, the clean-vs-corrupted AUC).
+
+Run::
+
+    python -m recipes.robustness --quick          # a subset, <= 15 minutes on a 2-core CPU
+    python -m recipes.robustness                  # the full suite
+    python -m recipes.robustness --report-only --out recipes/robustness/results   # the table from run files
+
+Every run is one file ``<out>/runs/<name>.json``: a rerun resumes, ``--report-only`` only reads them.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from recipes.common.cli import CLI, GridOptions
+from recipes.common.grid import Cell, load_runs, run_grid
+from recipes.common.progress import quiet_lightning
+from recipes.common.results import write_csv, write_markdown
+from recipes.robustness import control as control_data
+from recipes.robustness import corruptions, report
+
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
+FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
+              "covariate@100", "symmetric:0.4@10", "symmetric:0.4@1000", "instance@10", "instance@1000")  # fmt: skip
+FULL_CONTROL = tuple(f"{env}:{s}" for env in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5")
+                     for s in ("noisy_expert", "expert_random", "worse")) + ("Hopper-v5:worse:1",)  # fmt: skip
+
+
+@dataclass
+class Config:
+    """What the suite runs; the defaults are the full suite, ``--quick`` a subset (:data:`QUICK`).
+
+    Attributes:
+        cells: trained digits cells, ``kind[:rate][@n_trusted]`` (``recipes/robustness/corruptions.py``).
+        methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_paper, oracle.
+        seeds: seeds of the trained cells (the split, the corruption, the networks, the batches).
+        steps: classifier gradient steps of every method (the digits recipe's 1500).
+        batch_size: classifier batch size (the digits recipe's).
+        lr: classifier Adam learning rate (the digits recipe's).
+        hidden: classifier hidden width, two layers (the digits recipe's).
+        default: ``iswbc``'s estimator: the library's default.
+        paper: ``iswbc_paper``'s estimator, the paper's in-sample discriminator with its options.
+        paper_input: ``classifier``: the paper's discriminator sees the classifier's own penultimate
+            features (gradient stopped) and is refitted every 10 epochs, Adam 1e-3, weight decay 1e-4
+            (the digits recipe's ``iswbc_paper``); ``pixels``: it sees [pixels, one-hot label], fitted
+            once before training.
+        clip_max: both ISW-BC methods: cap on the weights (the digits recipe's).
+        delta: both ISW-BC methods: weights under it are dropped (the paper's δ; the digits recipe's).
+        control: weight-only MuJoCo cells, ``ENV:SETTING[:SUBSAMPLE]`` (``recipes/robustness/control.py``).
+        control_estimators: estimators of the weight-only cells, as ``fit_weights`` reads them.
+        control_seeds: seeds of the weight-only cells.
+    """
+
+    cells: list[str] = field(default_factory=lambda: list(FULL_CELLS))
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    steps: int = 1500
+    batch_size: int = 64
+    lr: float = 1e-3
+    hidden: int = 256
+    default: str = "auto"
+    paper: str = "paper@steps=300@hidden_sizes=256x256"
+    paper_input: str = "classifier"
+    clip_max: float = 10.0
+    delta: float = 0.5
+    control: list[str] = field(default_factory=lambda: list(FULL_CONTROL))
+    control_estimators: list[str] = field(default_factory=lambda: ["auto", "paper", "crossfit", "conditional", "mixture"])
+    control_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+
+
+#: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
+QUICK = {"cells": ["instance@100", "concentrated:0.6@100", "ood:0.3@100", "covariate@100"], "seeds": [0, 1],
+         "control": ["Hopper-v5:noisy_expert", "Hopper-v5:worse"], "control_estimators": ["auto", "paper", "crossfit"],
+         "control_seeds": [0]}  # fmt: skip
+
+
+@dataclass
+class Mode:
+    """Which suite, and whether to run it.
+
+    Attributes:
+        quick: run :data:`QUICK` (the fields given on the command line still win).
+        report_only: train nothing: rebuild ``results.csv``, ``results.md`` and ``paired.png`` from
+            ``<out>/runs/*.json`` (every run file there, whatever the cells flags say).
+    """
+
+    quick: bool = False
+    report_only: bool = False
+
+
+# ---------------------------------------------------------------------------- the library, in two calls
+def _callback(trusted: dict, union: Any, method: str, cfg: Config, seed: int) -> Any:
+    """The training-time weighting: ``DiscriminatorCallback`` with the default estimator fitted before
+    training, or the paper's (on the classifier's features, refitted every 10 epochs, or on pixels, once)."""
+    from lightning_iswbc import DiscriminatorCallback, WeightPostprocess
+    from lightning_iswbc.estimators import make_estimator
+
+    post = WeightPostprocess(clip_max=cfg.clip_max, delta=cfg.delta)
+    if method == "iswbc":
+        return DiscriminatorCallback(trusted, union, cfg.default, target_embedding="onehot", postprocess=post, seed=seed)
+    features = cfg.paper_input == "classifier"
+    est = make_estimator(cfg.paper, optimizer_kwargs={"lr": 1e-3, "weight_decay": 1e-4}) if features else cfg.paper
+    return DiscriminatorCallback(trusted, union, est, target_embedding="onehot", postprocess=post, seed=seed,
+                                 shared_backbone=features, schedule="refresh" if features else "pretrain",
+                                 refresh_every_n_epochs=10 if features else None)  # fmt: skip
+
+
+def _fit_weights(trusted: dict, supp: dict, estimator: str, is_corrupted: torch.Tensor, seed: int) -> torch.Tensor:
+    """Weight-only: ``fit_weights``' union weights (trusted first), raw ratios (no clip, no δ)."""
+    from lightning_iswbc import fit_weights
+
+    return fit_weights(trusted, supp, estimator, target_embedding="identity", is_corrupted=is_corrupted, seed=seed).weights
+
+
+# ---------------------------------------------------------------------------- runs
+def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any]:
+    """One (digits cell, method, seed): test accuracy and, for ISW-BC, its weights' quality."""
+    import lightning as L
+    from torch.utils.data import DataLoader
+
+    from lightning_iswbc import TensorDictDataset, batch_collate, make_union
+    from recipes.digits.run import Classifier
+
+    d = corruptions.make(cell, seed)
+    callbacks: list[L.Callback] = []
+    if method == "bc":
+        train = TensorDictDataset(d.trusted)
+    elif method == "oracle":
+        clean = ~d.is_corrupted
+        train = TensorDictDataset({k: torch.cat([d.trusted[k], d.supplementary[k][clean]]) for k in d.trusted})
+    elif method in ("nbcu", "iswbc", "iswbc_paper"):
+        train = make_union(d.trusted, d.supplementary, is_corrupted=d.is_corrupted)
+        if method != "nbcu":
+            callbacks.append(_callback(d.trusted, train, method, cfg, seed))
+    else:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    L.seed_everything(seed, verbose=False)
+    model = Classifier(cfg.hidden, cfg.lr)
+    trainer = L.Trainer(max_steps=cfg.steps, max_epochs=-1, accelerator="cpu", devices=1, logger=False,
+                        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=False,
+                        callbacks=callbacks)  # fmt: skip
+    loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
+                        generator=torch.Generator().manual_seed(seed))  # fmt: skip
+    start = time.time()
+    trainer.fit(model, loader)
+    with torch.no_grad():
+        right = (model.net(d.test["obs"]).argmax(1) == d.test["action"]).double()
+    w_test = d.test.get("weight", torch.ones(len(right))).double()  # covariate shift: accuracy under d_E
+    row: dict[str, Any] = {"suite": "trained", "cell": cell, "method": method, "seed": seed,
+                           "accuracy": float((w_test * right).sum() / w_test.sum()), "noise_rate": d.noise_rate,
+                           "wall_s": round(time.time() - start, 2)}  # fmt: skip
+    if callbacks:
+        w = callbacks[0].weights
+        is_trusted = torch.arange(len(w)) < len(d.trusted["action"])
+        row |= report.weight_quality(w, is_trusted, d.is_corrupted, d.true_ratio)
+    return row
+
+
+def run_weights(cell: str, estimator: str, seed: int) -> dict[str, Any]:
+    """One (control cell, estimator, seed): the quality of ``fit_weights``' weights, and the fit's seconds."""
+    d = control_data.load(cell, seed)
+    start = time.time()
+    w = _fit_weights(d.trusted, d.supplementary, estimator, d.is_corrupted, seed)
+    wall = round(time.time() - start, 2)
+    is_trusted = torch.arange(len(w)) < len(d.trusted["action"])
+    return {"suite": "weights", "cell": cell, "estimator": estimator, "seed": seed, "wall_s": wall,
+            "worse_return": d.worse_return, "expert_return": d.expert_return,
+            **report.weight_quality(w, is_trusted, d.is_corrupted)}  # fmt: skip
+
+
+def _run(kind: str, *args: Any) -> dict[str, Any]:
+    """The grid's one run function (module level, so ``--jobs`` can spawn it)."""
+    torch.set_num_threads(1)
+    return run_trained(*args) if kind == "trained" else run_weights(*args)
+
+
+def slug(text: str) -> str:
+    """A file-name-safe form of a cell or estimator spec: ``instance@100`` -> ``instance_100``."""
+    return re.sub(r"[^A-Za-z0-9.]+", "_", text)
+
+
+def grid(cfg: Config, out: Path) -> list[Cell]:
+    """Every run of ``cfg`` as a grid cell, with the settings its result depends on."""
+    learner = {k: v for k, v in asdict(cfg).items() if k in ("steps", "batch_size", "lr", "hidden")}
+    cells = []
+    for c in cfg.cells:
+        for seed in cfg.seeds:
+            for m in cfg.methods:
+                est = {"iswbc": {"estimator": cfg.default},
+                       "iswbc_paper": {"estimator": cfg.paper, "paper_input": cfg.paper_input}}.get(m, {})  # fmt: skip
+                post = {"clip_max": cfg.clip_max, "delta": cfg.delta} if est else {}
+                cells.append(Cell(f"{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("trained", c, m, seed, cfg),
+                                  {"cell": c, "method": m, "seed": seed, **learner, **est, **post}))  # fmt: skip
+    for c in cfg.control:
+        for seed in cfg.control_seeds:
+            for e in cfg.control_estimators:
+                cells.append(Cell(f"w_{slug(c)}-{slug(e)}-s{seed}", f"{c} weights {e} seed {seed}",
+                                  ("weights", c, e, seed), {"cell": c, "estimator": e, "seed": seed}))  # fmt: skip
+    return cells
+
+
+# ---------------------------------------------------------------------------- table
+def write_report(rows: list[dict[str, Any]], out: Path, header: str) -> str:
+    """``results.csv``, ``results.md`` and ``paired.png`` in ``out`` from the rows; returns the Markdown."""
+    trained = [r for r in rows if r.get("suite") == "trained"]
+    weights = [r for r in rows if r.get("suite") == "weights"]
+    cells = list(dict.fromkeys(r["cell"] for r in trained))
+    methods = [m for m in METHODS if any(r["method"] == m for r in trained)]
+    pairs = report.paired_rows(trained, cells)
+    paired_md, reading = report.paired_table(pairs)
+    parts = [header]
+    if trained:
+        parts += ["## Trained cells: test accuracy (%), mean ± SE over seeds; the ISW-BC methods' weights beside",
+                  report.digits_table(trained, cells, methods),
+                  "## The default (`iswbc`) paired with the others (same seeds; ± SE, `*` beyond 2 SE)", paired_md,
+                  "\n".join(f"- {line}" for line in reading)]  # fmt: skip
+    if weights:
+        controls = list(dict.fromkeys(r["cell"] for r in weights))
+        estimators = list(dict.fromkeys(r["estimator"] for r in weights))
+        parts += ["## Weight-only cells (MuJoCo): the weights' quality, mean ± SE over seeds",
+                  report.control_table(weights, controls, estimators)]  # fmt: skip
+    md = "\n\n".join(parts)
+    write_csv(out / "results.csv", rows)
+    write_markdown(out / "results.md", md)
+    report.plot(pairs, out / "paired.png")
+    return md
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    cli = CLI(__doc__)
+    cli.add(Config, presets=True)
+    cli.add(Mode)
+    cli.add(GridOptions, skip=("logger",), defaults={"out": "runs/robustness"})
+    args = cli.parse(argv)
+    mode, opts = args.make(Mode), args.make(GridOptions)
+    cfg = replace(Config(), **(QUICK if mode.quick else {}), **args.given(Config))
+    if cfg.paper_input not in ("classifier", "pixels"):
+        cli.error(f"--paper-input should be 'classifier' or 'pixels', got {cfg.paper_input!r}")
+    for m in cfg.methods:
+        if m not in METHODS:
+            cli.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    try:
+        for c in cfg.cells:
+            corruptions.parse(c)
+        for c in cfg.control:
+            control_data.parse(c)
+    except ValueError as err:
+        cli.error(str(err))
+    out = Path(opts.out)
+    torch.set_num_threads(1)
+    if mode.report_only:
+        rows = load_runs(out)
+        if not rows:
+            cli.error(f"--report-only reads {out}/runs/*.json and found none: run the suite with --out {out} first")
+    else:
+        cli.save(out / "config.yaml", args, cfg)
+        with quiet_lightning(opts.verbose):
+            rows, _ = run_grid(grid(cfg, out), _run, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
+                               line=_line)  # fmt: skip
+    steps = sorted({int(r["settings"]["steps"]) for r in rows if r.get("suite") == "trained"})
+    order = {c: i for i, c in enumerate([*cfg.cells, *cfg.control, *METHODS, *cfg.control_estimators])}
+
+    def place(r: dict[str, Any]) -> tuple:  # the grid's order, for run files read back by name too
+        return (order.get(r["cell"], len(order)), r["cell"], r["seed"], order.get(r.get("method", r.get("estimator")), 0))
+
+    rows = sorted(({k: v for k, v in r.items() if k != "settings"} for r in rows), key=place)
+    header = (f"# Robustness suite\n\nTrained cells: the digits recipe's learner, {', '.join(map(str, steps)) or '–'} "
+              f"steps; weight-only cells: `fit_weights`, raw ratios. {len(rows)} runs.")  # fmt: skip
+    md = write_report(rows, out, header)
+    print("\n" + md + f"\n\nwritten: {out / 'results.csv'}, {out / 'results.md'}, {out / 'paired.png'}")
+    return rows
+
+
+def _line(row: dict[str, Any]) -> str:
+    if row.get("suite") == "trained":
+        return f"accuracy {100 * float(row['accuracy']):.1f}%"
+    return f"ESS {row['ess']:.2f}, mass on corrupted {row['mass_corrupted']:.2f}, AUC {row['auc_clean_vs_corrupted']:.2f}"
+
+
+if __name__ == "__main__":
+    main()
