@@ -2,9 +2,10 @@
 
 Each field becomes a flag with its type and its doc (the class's ``Attributes:`` section or
 the string under the field): ``batch_size`` is ``--batch-size``; a bool is ``--x`` / ``--no-x``;
-a list or tuple takes ``a,b,c`` or YAML ``[a, b, c]``. ``--config run.yaml`` reads values from
-a file (the command line after it wins), and :meth:`CLI.save` writes the resolved values, in
-the same keys, beside a run's results, so ``--config <out>/config.yaml`` reruns it::
+a list or tuple takes ``a,b,c`` (whole numbers also as ranges, ``0-9``) or YAML ``[a, b, c]``.
+``--config run.yaml`` reads values from a file (the command line after it wins), and
+:meth:`CLI.save` writes the resolved values, in the same keys, beside a run's results, so
+``--config <out>/config.yaml`` reruns it::
 
     cli = CLI(__doc__)
     cli.add(Config, axes={"seed": "seeds"})  # a grid: ``--seeds 0,1,2`` instead of ``--seed``
@@ -82,6 +83,16 @@ def _sequence_elem(hint: Any) -> type | None:
     if typing.get_origin(hint) in (list, tuple) and args and (len(args) == 1 or args[1] is Ellipsis):
         return args[0] if args[0] in (int, float, str) else None
     return None
+
+
+def _expand(text: str, elem: type) -> list[Any]:
+    """One item of a ``a,b,c`` list: ``elem(text)``, or for whole numbers a range ``0-9`` (both ends in)."""
+    lo, sep, hi = text.partition("-")
+    if elem is int and sep and lo.isdigit() and hi.isdigit():
+        if int(hi) < int(lo):
+            raise ValueError(f"the range {text!r} runs backwards")
+        return list(range(int(lo), int(hi) + 1))
+    return [elem(text)]
 
 
 def _is_bool(hint: Any) -> bool:
@@ -224,9 +235,10 @@ class CLI:
                 if not value.lstrip().startswith("[") and value.strip() not in ("null", "None"):
                     parts = [v.strip() for v in value.split(",") if v.strip()]
                     try:
-                        value = json.dumps([elem(v) for v in parts])  # type: ignore[misc]
+                        value = json.dumps([x for v in parts for x in _expand(v, elem)])  # type: ignore[arg-type]
                     except ValueError:
-                        self.parser.error(f"{arg} takes a comma-separated list of {elem.__name__}, got {value!r}")
+                        ranges = " (ranges as 0-9)" if elem is int else ""
+                        self.parser.error(f"{arg} takes a comma-separated list of {elem.__name__}{ranges}, got {value!r}")
                 out += [arg, value]
             else:
                 out.append(arg)

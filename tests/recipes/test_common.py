@@ -51,7 +51,44 @@ def test_flags_docs_lists_and_bools(capsys: pytest.CaptureFixture) -> None:
         assert doc in text, doc
     with pytest.raises(SystemExit):
         _cli().parse(["--seeds", "a,b"])
-    assert "comma-separated list of int" in capsys.readouterr().err
+    assert "comma-separated list of int (ranges as 0-9)" in capsys.readouterr().err
+
+
+def test_whole_number_lists_take_ranges(capsys: pytest.CaptureFixture) -> None:
+    assert _cli().parse(["--seeds", "0-9"]).axis("seeds") == list(range(10))
+    assert _cli().parse(["--seeds=0-2,5,7-8"]).axis("seeds") == [0, 1, 2, 5, 7, 8]
+    with pytest.raises(SystemExit):
+        _cli().parse(["--seeds", "3-1"])
+    assert "ranges as 0-9" in capsys.readouterr().err
+    assert _cli().parse(["--names", "a-b"]).make(Toy).names == ("a-b",)  # text stays text
+
+
+def test_method_names_mean_one_thing_in_every_recipe() -> None:
+    import torch
+
+    from lightning_iswbc import DiscriminatorCallback, PaperDiscriminator, TensorDictDataset, UnionDataset
+    from recipes.common.methods import make_weighting, training_set
+
+    trusted = {"obs": torch.randn(8, 2), "action": torch.randint(0, 2, (8,))}
+    supp = {"obs": torch.randn(20, 2), "action": torch.randint(0, 2, (20,))}
+    bad = torch.arange(20) < 5
+    sizes = {m: len(training_set(m, trusted, supp, is_corrupted=bad)) for m in ("bc", "nbcu", "iswbc", "oracle")}
+    assert sizes == {"bc": 8, "nbcu": 28, "iswbc": 28, "oracle": 8 + 15}
+    assert isinstance(training_set("bc", trusted, supp), TensorDictDataset)
+    union = training_set("iswbc", trusted, supp, is_corrupted=bad)
+    assert isinstance(union, UnionDataset)
+    with pytest.raises(ValueError, match="no known corruption"):
+        training_set("oracle", trusted, supp)
+    with pytest.raises(ValueError, match="unknown method 'iswbc_xfit'"):
+        training_set("iswbc_xfit", trusted, supp)
+    assert all(make_weighting(m, trusted, union) is None for m in ("bc", "nbcu", "oracle"))
+    default = make_weighting("iswbc", trusted, union, target_embedding="onehot")
+    paper = make_weighting("iswbc_paper", trusted, union, target_embedding="onehot")
+    assert isinstance(default, DiscriminatorCallback) and default.estimator.name == "auto"
+    assert isinstance(paper.estimator, PaperDiscriminator) and paper.schedule == "joint"
+    mine = make_weighting("iswbc_paper", trusted, union, seed=3,
+                          iswbc_paper={"estimator": PaperDiscriminator(steps=5), "schedule": "pretrain"})
+    assert (mine.schedule, mine.estimator.steps, mine.seed) == ("pretrain", 5, 3)
 
 
 def test_config_round_trip(tmp_path: Path) -> None:
