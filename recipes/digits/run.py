@@ -6,15 +6,16 @@ images), so it runs anywhere with no download:
 - trusted ("expert") set: ``n_trusted`` clean training samples;
 - supplementary set: the rest of the training split with a fraction ``noise`` of labels
   corrupted, symmetric (uniform over the other classes) or pair-flip (class k -> k+1);
-- learners, one MLP recipe for all: BC (trusted only), NBCU (union, weight 1), ISW-BC
-  (union, ``DiscriminatorCallback`` weights from the default cross-fitted factorised
-  estimator), ISW-BC with the paper's in-sample discriminator (``iswbc_paper``), oracle (trusted + the clean supplementary
-  samples only: the ceiling of any data selection; it uses the corruption flags, which no
-  other learner sees);
+- learners, one MLP recipe for all, by the methods of :mod:`recipes.common.methods`: BC
+  (trusted only), NBCU (union, weight 1), ISW-BC (``iswbc``: union, ``DiscriminatorCallback``
+  weights from the default cross-fitted factorised estimator), ISW-BC with the paper's in-sample
+  discriminator (``iswbc_paper``), oracle (trusted + the clean supplementary samples only: the
+  ceiling of any data selection; it uses the corruption flags, which no other learner sees);
 - metric: accuracy on a clean held-out test split; for ISW-BC also the effective sample
   size and the mean weight on clean vs corrupted supplementary samples.
 
-Run: ``python -m recipes.digits`` (add ``--help`` for the options).
+Run: ``python -m recipes.digits`` (one seed of both settings, about 3 minutes; ``--seeds 0-9``
+for the README's 10-seed table; ``--help`` for the options).
 """
 
 from __future__ import annotations
@@ -31,18 +32,18 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import (
-    DiscriminatorCallback,
     ImportanceWeightedSampler,
-    TensorDictDataset,
+    OneHotEmbedding,
+    PaperDiscriminator,
     UnionDataset,
     batch_collate,
-    make_union,
     weighted_mean,
 )
 from lightning_iswbc.estimators import FactorisedClassifierRatio
 from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, run_grid
 from recipes.common.loggers import describe, finish, make_logger
+from recipes.common.methods import check_method, make_weighting, training_set
 from recipes.common.progress import quiet_lightning
 from recipes.common.results import Stat, summary, write_csv, write_markdown
 from recipes.common.suspects import write_suspects
@@ -58,9 +59,10 @@ class Config:
     """Noise settings as ``kind:rate``; kind is ``symmetric`` or ``pairflip``."""
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     """Learners, a subset of bc, nbcu, iswbc, iswbc_paper, oracle."""
-    seeds: list[int] = field(default_factory=lambda: list(range(10)))
-    """One run per (setting, method, seed). Ten: with three, the table moved by more than the
-    differences it is read for (ISW-BC 94.5 on seeds 0-2 against 95.1 on all ten, symmetric 40%)."""
+    seeds: list[int] = field(default_factory=lambda: [0])
+    """One run per (setting, method, seed); ``0-9`` is a range. One seed (about 3 minutes) shows every
+    method's ranking; the README's table takes ten (about 30 minutes): with three, it moved by more than
+    the differences it is read for (ISW-BC 94.5 on seeds 0-2 against 95.1 on all ten, symmetric 40%)."""
     n_trusted: int = 100
     """Clean trusted samples (the rest of the training split is supplementary)."""
     test_fraction: float = 0.3
@@ -172,40 +174,32 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
             verbose: bool = False, suspects: bool = False) -> dict[str, object]:  # fmt: skip
     """One (method, setting, seed): its row; with ``suspects`` (ISW-BC) also ``weights_<setting>.csv``
     and ``suspects_<setting>.png`` in ``out``."""
+    check_method(method, METHODS)
+    if cfg.disc_input not in ("pixels", "classifier"):
+        raise ValueError(f"`disc_input` should be 'pixels' or 'classifier', got {cfg.disc_input!r}")
     data = make_data(kind, rate, seed, cfg)
     expert, supp, flags = data["expert"], data["supplementary"], data["is_corrupted"]
     assert isinstance(expert, dict) and isinstance(supp, dict) and isinstance(flags, torch.Tensor)
-    callbacks: list[L.Callback] = []
-    disc = None
+    train = training_set(method, expert, supp, is_corrupted=flags)
     sampler = None
-    if method == "bc":
-        train = TensorDictDataset(expert)
-    elif method == "oracle":
-        clean = ~flags
-        train = TensorDictDataset({k: torch.cat([expert[k], supp[k][clean]]) for k in expert})
-    elif method in ("nbcu", "iswbc", "iswbc_paper"):
-        train = make_union(expert, supp, is_corrupted=flags)
-        if cfg.resample and method != "nbcu":
-            sampler = ImportanceWeightedSampler(torch.ones(len(train)), num_samples=len(train), seed=seed)
-        if method == "iswbc":  # the library's default: the cross-fitted factorised estimator
-            est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds,
-                                            refine=cfg.refine)  # fmt: skip
-            disc = DiscriminatorCallback(expert, train, target_embedding="onehot", num_classes=10, estimator=est,
-                                         clip_max=cfg.clip_max, delta=cfg.delta, seed=seed, sampler=sampler)  # fmt: skip
-            callbacks.append(disc)
-        elif method == "iswbc_paper":
-            disc = DiscriminatorCallback(
-                expert, train, target_embedding="onehot", num_classes=10, estimator="paper",
-                schedule="pretrain" if cfg.disc_input == "pixels" else "refresh",
-                shared_backbone=cfg.disc_input == "classifier", refresh_every_n_epochs=cfg.refresh_every,
-                pretrain_steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
-                batch_size=cfg.batch_size, clip_max=cfg.clip_max,
-                optimizer_kwargs={"lr": cfg.disc_lr, "weight_decay": cfg.disc_weight_decay}, seed=seed,
-                sampler=sampler,
-            )
-            callbacks.append(disc)
-    else:
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if cfg.resample and method.startswith("iswbc"):
+        sampler = ImportanceWeightedSampler(torch.ones(len(train)), num_samples=len(train), seed=seed)
+    # The library's default for labels, with this job's rounds; the paper's discriminator on pixels
+    # (fitted once) or on the classifier's features (refitted every `refresh_every` epochs).
+    est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds,
+                                    refine=cfg.refine)  # fmt: skip
+    paper = PaperDiscriminator(steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
+                               batch_size=cfg.batch_size,
+                               optimizer_kwargs={"lr": cfg.disc_lr, "weight_decay": cfg.disc_weight_decay})  # fmt: skip
+    on_features = cfg.disc_input == "classifier"
+    disc = make_weighting(
+        method, expert, train, target_embedding=OneHotEmbedding(10), seed=seed, sampler=sampler,
+        iswbc={"estimator": est, "postprocess": {"clip_max": cfg.clip_max, "delta": cfg.delta}},
+        iswbc_paper={"estimator": paper, "schedule": "refresh" if on_features else "pretrain",
+                     "shared_backbone": on_features, "postprocess": {"clip_max": cfg.clip_max},
+                     **({"refresh_every_n_epochs": cfg.refresh_every} if on_features else {})},
+    )  # fmt: skip
+    callbacks: list[L.Callback] = [disc] if disc is not None else []
     L.seed_everything(seed, verbose=False)
     model = Classifier(cfg.hidden, cfg.lr)
     log = make_logger(logger, Path(out) / "logs", name="digits", version=f"{kind}_{rate}-{method}-s{seed}")
@@ -293,8 +287,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     write_csv(out / "results.csv", rows)
     table = summarize(rows, cfg)
     write_markdown(out / "results.md", table)
-    pictures = [p for k, r in settings for p in (out / f"weights_{k}_{r}.csv", out / f"suspects_{k}_{r}.png") if p.exists()]
-    written = ", ".join(str(f) for f in [out / "results.csv", out / "results.md", out / "config.yaml", *pictures])
+    weights = [p for k, r in settings if (p := out / f"weights_{k}_{r}.csv").exists()]
+    pictures = [p for k, r in settings if (p := out / f"suspects_{k}_{r}.png").exists()]
+    written = ", ".join(str(f) for f in [out / "results.csv", out / "results.md", out / "config.yaml", *weights])
     logs = describe(opts.logger, out / "logs")
     print("\n" + table + f"\n\nwritten: {written}" + (f"\n{logs}" if logs else ""))
+    if pictures:
+        print(f"the lowest-weight supplementary images (ISW-BC, seed {cfg.seeds[0]}): " + ", ".join(map(str, pictures)))
+    if len(cfg.seeds) == 1:
+        print("one seed shows the ranking; the README's 10-seed table: --seeds 0-9 (about 30 minutes here)")
     return rows
