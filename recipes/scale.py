@@ -5,9 +5,9 @@ to ``.npy`` files and memory-mapped, so the 10⁷ case reads 2.6 GB from disk in
 copies) and 1 000 trusted ones goes through what a user runs:
 
 1. ``make_union`` (above 1 GiB the union indexes the memory-mapped arrays in place);
-2. the callback's discriminator fit before training (``estimator="paper"``, ``pretrain``
-   schedule, 300 steps of a 64-64 MLP: a fixed cost) and the union-wide weights by batched
-   inference (one pass over every sample, linear in ``n``), timed apart;
+2. ``fit_weights`` with the paper's discriminator (``PaperDiscriminator``, 300 steps of a
+   64-64 MLP: a fixed cost, as the callback's ``pretrain`` schedule fits it) and the union-wide
+   weights by batched inference (one pass over every sample, linear in ``n``), timed apart;
 3. one epoch of ``ImportanceWeightedSampler`` draws (``n`` indices by inverse CDF).
 
 A last row draws from 2²⁴ + 1 weights, beyond ``torch.multinomial``'s limit of 2²⁴
@@ -28,19 +28,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
 from lightning_iswbc import (
-    DiscriminatorCallback,
     ImportanceWeightedSampler,
+    OneHotEmbedding,
+    PaperDiscriminator,
     TensorDictDataset,
-    batch_collate,
+    fit_weights,
     make_union,
 )
-from recipes.weights import NullLearner
+from lightning_iswbc.estimators import FitContext
 
 DIM, N_TRUSTED, CHUNK = 64, 1000, 1 << 20
 
@@ -99,20 +98,17 @@ def measure(n: int, folder: Path) -> list[dict[str, Any]]:
     x, y = stage("write + memory-map the data", lambda: write_data(folder, n))
     g = torch.Generator().manual_seed(1)
     xe = torch.randn(N_TRUSTED, DIM, generator=g)
-    trusted = {"x": xe, "y": (xe[:, 0] > 0).long()}
+    # A dataset, not the dict: fit_weights given a ready union counts a dict's keys as its samples.
+    trusted = TensorDictDataset({"x": xe, "y": (xe[:, 0] > 0).long()})
     union = stage("make_union", lambda: make_union(trusted, TensorDictDataset({"x": torch.from_numpy(x),
                                                                                "y": torch.from_numpy(y)})))
-    cb = DiscriminatorCallback(trusted, union, input_key="x", target_key="y", target_embedding="onehot",
-                               num_classes=2, estimator="paper", schedule="pretrain", pretrain_steps=300,
-                               hidden_sizes=(64, 64), batch_size=256, inference_batch_size=65536)  # fmt: skip
-    trainer = L.Trainer(max_steps=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                        enable_model_summary=False, enable_progress_bar=False, callbacks=[cb])  # fmt: skip
-    learner = NullLearner()
-    loader = DataLoader(union, batch_size=256, collate_fn=batch_collate)
-    stage("fit + union-wide weights", lambda: trainer.fit(learner, loader))
-    stage("union-wide weights alone (one pass)", lambda: cb._refresh_union_weights(learner))
-    w = cb.weights
-    assert w is not None and len(w) == len(union)
+    keys = {"input_key": "x", "target_key": "y", "target_embedding": OneHotEmbedding(2), "inference_batch_size": 65536}
+    est = PaperDiscriminator(steps=300, hidden_sizes=(64, 64), batch_size=256)
+    result = stage("fit + union-wide weights", lambda: fit_weights(trusted, union, est, **keys))
+    ctx = FitContext(union, expert=trusted, **keys)
+    stage("union-wide weights alone (one pass)", lambda: est.union_logits(ctx))
+    w = result.weights
+    assert len(w) == len(union)
     sampler = ImportanceWeightedSampler(w, num_samples=len(union), seed=0)
     draws = stage("one epoch of sampler draws", lambda: list(sampler))
     assert len(draws) == len(union)
