@@ -3,7 +3,7 @@
 ::
 
     python -m recipes.mujoco.benchmark --envs Hopper-v5 --settings noisy_expert \\
-        --methods bc,nbcu,iswbc,oracle --seeds 0,1 --steps 50000 --out runs/mujoco --jobs 2
+        --methods bc,nbcu,iswbc,iswbc_paper,oracle --seeds 0,1 --steps 50000 --out runs/mujoco --jobs 2
 
 Writes into ``--out``: ``runs/<env>_<setting>_<method>_s<seed>.json`` (one per finished
 run, written atomically by the run's own process), ``results.csv`` (one row per run),
@@ -73,19 +73,19 @@ PAPER = {
         "nbcu": (3259, 5561, 558, 518),
         "demodice": (2523, 6020, 1990, 1685),
         "dwbc": (3270, 5688, 3317, 1985),
-        "iswbc": (3075, 9284, 2624, 2859),
+        "iswbc_paper": (3075, 9284, 2624, 2859),
     },
     "expert_random": {
         "nbcu": (4316, -14, 3401, 1189),
         "demodice": (4097, 7401, 3556, 4451),
         "dwbc": (3447, 5307, 3286, 1451),
-        "iswbc": (4467, 8697, 3584, 4528),
+        "iswbc_paper": (4467, 8697, 3584, 4528),
     },
     "full_replay": {
         "nbcu": (4932, 10566, 3241, 4462),
         "demodice": (5000, 10781, 3394, 4537),
         "dwbc": (2951, 1485, 2567, 1572),
-        "iswbc": (4933, 10786, 3434, 4475),
+        "iswbc_paper": (4933, 10786, 3434, 4475),
     },
 }
 #: (setting, method) cells that do not exist: the oracle needs known corruption to leave
@@ -222,7 +222,7 @@ def report(out: Path, results: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> None:
     cli = CLI(__doc__)
     cli.add(Config, skip=("extra",), axes={"env": "envs", "setting": "settings", "method": "methods", "seed": "seeds"},
-            defaults={"methods": ("bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc"), "seeds": (0, 1, 2, 3, 4)})
+            defaults={"methods": METHODS, "seeds": (0, 1, 2, 3, 4)})
     cli.add(GridOptions, defaults={"out": "runs/mujoco"})
     args = cli.parse(argv)
     base, opts = args.make(Config), args.make(GridOptions)

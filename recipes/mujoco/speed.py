@@ -11,11 +11,12 @@ rounds of steps/s after ``--warmup`` steps, and each variant's ratio to the plai
 Variants: ``plain_nbcu`` (no Lightning, no DataLoader: index tensors, step Adam),
 ``plain_iswbc_joint`` (the same loop plus one discriminator step with the interpolate
 penalty, written with ``lightning_iswbc.functional``), ``lightning_nbcu``,
-``lightning_iswbc_joint`` (``DiscriminatorCallback``, joint, interpolate GP) and
+``lightning_iswbc_joint`` (``DiscriminatorCallback`` with the paper's discriminator, joint,
+interpolate GP) and
 ``lightning_iswbc_pretrain`` (pretrain schedule; the discriminator's pretraining is
 not counted, it happens before the timed steps), and what the joint step is made of:
 ``lightning_iswbc_joint_nogp`` (no gradient penalty), ``lightning_iswbc_joint_every2`` /
-``_every4`` (one discriminator step every 2 / 4 batches, ``disc_update_every``),
+``_every4`` (one discriminator step every 2 / 4 batches, ``PaperDiscriminator(update_every=)``),
 ``lightning_iswbc_joint_lazygp4`` (the penalty on every 4th discriminator step, ``gp_every``),
 their combination, and ``lightning_demodice`` (``DemoDICECallback``; needs ``--synthetic``
 or data with next states). ``total_nbcu`` and ``total_iswbc_default`` time whole runs of
@@ -40,6 +41,7 @@ from lightning_iswbc import (
     Discriminator,
     DiscriminatorCallback,
     IdentityEmbedding,
+    PaperDiscriminator,
     batch_collate,
     make_union,
 )
@@ -101,26 +103,22 @@ def plain(expert: dict, supp: dict, steps: int, warmup: int, joint: bool) -> flo
     return steps / (time.perf_counter() - t0)
 
 
-def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str | None, **cb_kwargs) -> float:
+def lightning(expert: dict, supp: dict, steps: int, warmup: int, schedule: str | None, **paper_kwargs) -> float:
+    """Steps/s of a Lightning run; ``schedule``: ``None`` (NBCU), ``demodice``, ``default`` (the
+    callback's default estimator, fitted before training) or the paper's discriminator's schedule,
+    with ``paper_kwargs`` for :class:`~lightning_iswbc.PaperDiscriminator`."""
     torch.manual_seed(0)
     union = make_union(expert, supp)
     module = PolicyModule(expert["obs"].shape[1], expert["action"].shape[1])
     callbacks: list[L.Callback] = [_Clock(warmup)]
     if schedule == "demodice":
-        callbacks.append(DemoDICECallback(expert, union, **cb_kwargs))
-    elif schedule == "default":  # the callback's default estimator, fitted before training
-        callbacks.append(DiscriminatorCallback(expert, union, **cb_kwargs))
+        callbacks.append(DemoDICECallback(expert, union))
+    elif schedule == "default":
+        callbacks.append(DiscriminatorCallback(expert, union))
     elif schedule is not None:
-        callbacks.append(
-            DiscriminatorCallback(
-                expert,
-                union,
-                estimator="paper",
-                schedule=schedule,
-                pretrain_steps=50 if schedule == "pretrain" else 0,
-                **{"gradient_penalty": "interpolates", **cb_kwargs},
-            )
-        )
+        paper = PaperDiscriminator(**{"steps": 50 if schedule == "pretrain" else 0, "gradient_penalty": "interpolates",
+                                      **paper_kwargs})  # fmt: skip
+        callbacks.append(DiscriminatorCallback(expert, union, paper, schedule=schedule))
     total = steps + max(warmup, 0)
     sampler = RandomSampler(union, replacement=True, num_samples=total * BATCH)
     loader = DataLoader(union, batch_size=BATCH, sampler=sampler, collate_fn=batch_collate)
@@ -179,13 +177,13 @@ def main() -> None:
         "lightning_iswbc_joint_nogp": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
                                                         gradient_penalty=None),
         "lightning_iswbc_joint_every2": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
-                                                          disc_update_every=2),
+                                                          update_every=2),
         "lightning_iswbc_joint_every4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
-                                                          disc_update_every=4),
+                                                          update_every=4),
         "lightning_iswbc_joint_lazygp4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
                                                            gp_every=4),
         "lightning_iswbc_joint_every2_lazygp4": lambda: lightning(expert, supp, args.steps, args.warmup, "joint",
-                                                                  disc_update_every=2, gp_every=4),
+                                                                  update_every=2, gp_every=4),
         "lightning_demodice": lambda: lightning(expert, supp, args.steps, args.warmup, "demodice"),
         # Whole runs, timed from the start of training: the default estimator's fit is included.
         "total_nbcu": lambda: lightning(expert, supp, args.total_steps, -1, None),

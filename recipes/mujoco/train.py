@@ -1,15 +1,16 @@
 """One training run: (environment, setting, method, seed) → learning curve, final score.
 
-Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`):
+Methods (all the same :class:`~recipes.mujoco.policy.PolicyModule`; the names of
+:mod:`recipes.common.methods`):
 
 - ``bc``: the (scarce) expert data only;
 - ``nbcu``: the union, every weight 1;
-- ``iswbc``: the union with :class:`~lightning_iswbc.DiscriminatorCallback`, joint schedule,
-  interpolate gradient penalty (the published MuJoCo protocol, ``estimator="paper"``);
-- ``iswbc_xfit``: the union with the callback's default estimator, fitted before training (this
+- ``iswbc_paper``: the union with :class:`~lightning_iswbc.DiscriminatorCallback` and the paper's
+  discriminator, joint schedule, interpolate gradient penalty (the published MuJoCo protocol);
+- ``iswbc``: the union with the callback's default estimator, fitted before training (this
   recipe's data mark episode starts, so for its continuous actions the action-noise mixture
   pooled over each episode, ``lightning_iswbc.estimators.EPISODIC_DEFAULT``; ``--estimator`` picks
-  another, e.g. ``conditional``, the default before 2026-12-17);
+  another, e.g. ``conditional``);
 - ``oracle``: BC on the expert data plus the clean part of the supplementary data;
 - ``demodice`` / ``dwbc``: the union with the package's ``DemoDICECallback`` /
   ``DWBCCallback``.
@@ -34,17 +35,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, RandomSampler
 
-from lightning_iswbc import (
-    DemoDICECallback,
-    DiscriminatorCallback,
-    DWBCCallback,
-    ImportanceWeightedSampler,
-    TensorDictDataset,
-    batch_collate,
-    make_union,
-)
+from lightning_iswbc import ImportanceWeightedSampler, PaperDiscriminator, batch_collate
 from recipes.common.grid import run_single
 from recipes.common.loggers import finish, make_logger
+from recipes.common.methods import check_method, make_weighting, training_set
 from recipes.mujoco.data import (
     OfflineData,
     load_hdf5,
@@ -59,7 +53,7 @@ from recipes.mujoco.data import (
 from recipes.mujoco.experts import EXPERT_DIR, ensure_minari, load_expert, rollout_returns
 from recipes.mujoco.policy import EvalCallback, PolicyModule
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_xfit", "oracle", "demodice", "dwbc")
+METHODS = ("bc", "nbcu", "iswbc_paper", "iswbc", "oracle", "demodice", "dwbc")
 OWN = "own"  # the setting of your own expert and supplementary files
 
 
@@ -84,7 +78,7 @@ class Config:
         final_evals: the final score is the mean of the last this many evaluations.
         subsample: keep every n-th step of the expert trajectory (GAIL protocol). 0: 20 for our
             generated settings (the calibration in the README), 1 (everything) for your own files.
-        gp_coef: ISW-BC's interpolate gradient penalty coefficient (published code: 1).
+        gp_coef: ``iswbc_paper``'s interpolate gradient penalty coefficient (published code: 1).
         data: ``minari`` (our generated datasets, or public ones by ID with
             ``expert_source``/``random_source``) or a path prefix ``X`` with ``X_expert.hdf5``
             and ``X_random.hdf5`` in D4RL layout.
@@ -106,14 +100,16 @@ class Config:
             measured return, or with your own files the mean return of the ``expert`` file's episodes.
         random_return: the return that scores 0%. Default: our measured random return, or with your
             own files the uniform-random policy's, measured over 10 episodes before training.
-        resample: ``iswbc``/``iswbc_xfit``: apply the weights by drawing each batch ∝ weight
+        resample: ``iswbc``/``iswbc_paper``: apply the weights by drawing each batch ∝ weight
             (``ImportanceWeightedSampler``) instead of weighting each sample's loss.
-        estimator: ``iswbc_xfit`` only: the ratio estimator with its options, as
+        estimator: ``iswbc`` only: the ratio estimator with its options, as
             ``make_estimator`` reads them (``conditional@marginal_power=0.5``); empty for the
             callback's default.
         policy: the policy's distribution: ``tanh_gaussian`` (the published code's: a Gaussian on
             ``atanh(a)``) or ``bounded_gaussian`` (a Gaussian on ``a`` with mean ``tanh(m(s))``).
-        extra: more keyword arguments for the weighting callback (not on the command line).
+        extra: more keyword arguments for the weighting callback (not on the command line):
+            ``postprocess``, ``name``; ``rule=DemoDICE(...)`` / ``rule=DWBC(...)``, or
+            ``estimator=PaperDiscriminator(...)`` for ``iswbc_paper``.
     """
 
     env: str = "Hopper-v5"
@@ -268,50 +264,30 @@ def load_replay(cfg: Config) -> list:
 
 def build(cfg: Config, data: OfflineData) -> tuple[PolicyModule, DataLoader, list[L.Callback]]:
     """The module, the loader and the weighting callback(s) of ``cfg.method``."""
-    if cfg.method not in METHODS:
-        raise ValueError(f"`method` should be one of {METHODS}, got {cfg.method!r}")
+    check_method(cfg.method, METHODS)
     obs_dim, act_dim = data.expert["obs"].shape[1], data.expert["action"].shape[1]
     module = PolicyModule(obs_dim, act_dim, data.obs_mean, data.obs_std, lr=cfg.lr, action_low=data.action_low,
                           action_high=data.action_high, policy=cfg.policy)  # fmt: skip
     callbacks: list[L.Callback] = []
     weighted: ImportanceWeightedSampler | None = None
-    if cfg.resample and cfg.method not in ("iswbc", "iswbc_xfit"):
+    if cfg.resample and cfg.method not in ("iswbc", "iswbc_paper"):
         raise ValueError(f"`resample` applies ISW-BC's weights by resampling; method {cfg.method!r} has none to apply")
-    if cfg.method == "bc":
-        train_set = TensorDictDataset(data.expert)
-    elif cfg.method == "oracle":
-        if not bool(data.is_corrupted.any()):
-            raise ValueError(f"the oracle needs known corruption to leave out; setting {cfg.setting!r} has none "
-                             "(its oracle would be NBCU)")  # fmt: skip
-        train_set = TensorDictDataset(data.oracle_expert())
-    else:
-        train_set = make_union(data.expert, data.supplementary, is_corrupted=data.is_corrupted)
-        if cfg.resample:  # checked above: an ISW-BC method
-            weighted = ImportanceWeightedSampler(torch.ones(len(train_set)), num_samples=cfg.eval_every * cfg.batch_size,
-                                                 seed=cfg.seed)  # fmt: skip
-        if cfg.method == "iswbc":
-            callbacks.append(
-                DiscriminatorCallback(
-                    data.expert,
-                    train_set,
-                    estimator="paper",  # the published configuration; see recipes/mujoco/README.md
-                    schedule="joint",
-                    gradient_penalty="interpolates",
-                    gp_coef=cfg.gp_coef,
-                    batch_size=cfg.batch_size,
-                    seed=cfg.seed,
-                    sampler=weighted,
-                    **cfg.extra,
-                )
-            )
-        elif cfg.method == "iswbc_xfit":
-            callbacks.append(DiscriminatorCallback(data.expert, train_set, estimator=cfg.estimator or "auto", seed=cfg.seed,
-                                                   sampler=weighted, **cfg.extra))  # fmt: skip
-        elif cfg.method == "demodice":
-            # Cost network BCE + interpolate GP 0.1, ν with γ = 0.99 and α = 0 (published).
-            callbacks.append(DemoDICECallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
-        elif cfg.method == "dwbc":
-            callbacks.append(DWBCCallback(data.expert, train_set, batch_size=cfg.batch_size, seed=cfg.seed, **cfg.extra))
+    if cfg.method == "oracle" and not bool(data.is_corrupted.any()):
+        raise ValueError(f"the oracle needs known corruption to leave out; setting {cfg.setting!r} has none "
+                         "(its oracle would be NBCU)")  # fmt: skip
+    train_set = training_set(cfg.method, data.expert, data.supplementary, is_corrupted=data.is_corrupted)
+    if cfg.resample:  # checked above: an ISW-BC method
+        weighted = ImportanceWeightedSampler(torch.ones(len(train_set)), num_samples=cfg.eval_every * cfg.batch_size,
+                                             seed=cfg.seed)  # fmt: skip
+    # iswbc_paper: the published configuration (joint schedule, interpolate penalty); DemoDICE and
+    # DWBC as published (their components' defaults); see recipes/mujoco/README.md.
+    paper = PaperDiscriminator(gradient_penalty="interpolates", gp_coef=cfg.gp_coef)
+    cb = make_weighting(cfg.method, data.expert, train_set, seed=cfg.seed,
+                        iswbc={"estimator": cfg.estimator or "auto", "sampler": weighted, **cfg.extra},
+                        iswbc_paper={"estimator": paper, "schedule": "joint", "sampler": weighted, **cfg.extra},
+                        demodice=cfg.extra, dwbc=cfg.extra)  # fmt: skip
+    if cb is not None:
+        callbacks.append(cb)
     # One "epoch" = one evaluation interval: epoch-end work (full-union weight refresh,
     # metrics) then runs once per evaluation instead of every len(union)/batch steps.
     g = torch.Generator().manual_seed(cfg.seed)

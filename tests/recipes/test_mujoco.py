@@ -285,7 +285,7 @@ def test_evaluate_reports_action_size_and_length():
     assert zero["action_sq"] == 0.0 and len(half) == 2
 
 
-@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "oracle", "demodice", "dwbc"])
+@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "iswbc_paper", "oracle", "demodice", "dwbc"])
 def test_each_method_trains(trajs, method):
     d = make_setting("noisy_expert", *trajs, subsample=2)
     cfg = Config(method=method, steps=4, batch_size=32, eval_every=4)
@@ -301,7 +301,7 @@ def test_each_method_trains(trajs, method):
         accelerator="cpu",
     ).fit(module, loader)
     assert any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))
-    if method in ("iswbc", "demodice"):
+    if method in ("iswbc", "iswbc_paper", "demodice"):
         w = callbacks[0].weights
         assert w is not None and len(w) == len(loader.dataset) and (w >= 0).all()
     n_train = len(loader.dataset)
@@ -311,13 +311,18 @@ def test_each_method_trains(trajs, method):
 
 def test_default_estimator_takes_options_from_the_config(trajs):
     d = make_setting("noisy_expert", *trajs, subsample=2)
-    cfg = Config(method="iswbc_xfit", steps=2, batch_size=32, eval_every=2,
+    cfg = Config(method="iswbc", steps=2, batch_size=32, eval_every=2,
                  estimator="conditional@marginal_power=0.5@steps=3@folds=2@hidden_sizes=8@batch_size=8")  # fmt: skip
     _, _, callbacks = build(cfg, d)
     est = callbacks[0].estimator
     assert est.marginal_power == 0.5 and est.joint.steps == 3 and est.joint.hidden_sizes == (8,)
-    _, _, (default,) = build(Config(method="iswbc_xfit"), d)
-    assert default.estimator.name == "mixture+episodes"  # its data mark episode starts (is_init)
+    from lightning_iswbc.estimators import EPISODIC_DEFAULT, FitContext
+
+    _, _, (default,) = build(Config(method="iswbc"), d)
+    ctx = FitContext(default.union, expert=d.expert)
+    assert default.estimator.choose(ctx) == EPISODIC_DEFAULT  # its data mark episode starts (is_init)
+    _, _, (paper,) = build(Config(method="iswbc_paper", gp_coef=0.5), d)
+    assert (paper.schedule, paper.estimator.gradient_penalty, paper.estimator.gp_coef) == ("joint", "interpolates", 0.5)
 
 
 def test_policy_distribution_comes_from_the_config(trajs):
@@ -330,7 +335,7 @@ def test_resample_draws_batches_by_weight_and_only_for_iswbc(trajs):
     from lightning_iswbc import ImportanceWeightedSampler
 
     d = make_setting("noisy_expert", *trajs, subsample=2)
-    _, loader, (cb,) = build(Config(method="iswbc_xfit", resample=True, steps=4, batch_size=32, eval_every=4), d)
+    _, loader, (cb,) = build(Config(method="iswbc", resample=True, steps=4, batch_size=32, eval_every=4), d)
     assert isinstance(loader.sampler, ImportanceWeightedSampler) and cb.sampler is loader.sampler
     with pytest.raises(ValueError, match="method 'nbcu' has none to apply"):
         build(Config(method="nbcu", resample=True), d)
@@ -346,6 +351,8 @@ def test_benchmark_command_tiny_and_resumable(tmp_path):
         "recipes.mujoco.benchmark",
         "--methods",
         "bc,iswbc",
+        "--estimator",
+        "conditional@steps=10@folds=2@hidden_sizes=8@batch_size=16",
         "--seeds",
         "0",
         "--steps",
@@ -409,8 +416,9 @@ def test_train_command_logs_and_its_config_round_trips(tiny_env, tmp_path, monke
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tiny_env / "minari"))
     monkeypatch.setenv("WANDB_MODE", "offline")
-    args = ["--method", "iswbc", "--steps", "20", "--eval-every", "10", "--eval-episodes", "1", "--final-evals", "1",
-            "--subsample", "2", "--batch-size", "32", "--expert-dir", str(tiny_env / "experts"), "--logger", logger]  # fmt: skip
+    args = ["--method", "iswbc", "--estimator", "conditional@steps=10@folds=2@hidden_sizes=8@batch_size=16", "--steps",
+            "20", "--eval-every", "10", "--eval-episodes", "1", "--final-evals", "1", "--subsample", "2", "--batch-size",
+            "32", "--expert-dir", str(tiny_env / "experts"), "--logger", logger]  # fmt: skip
     res = main([*args, "--out", str(tmp_path / "a")])
     name = "Hopper-v5_noisy_expert_iswbc_s0"
     assert (tmp_path / "a" / f"{name}.json").exists() and res["steps"] == 20
@@ -467,7 +475,7 @@ def test_own_data_train_command_of_the_readme(tmp_path, monkeypatch):
     assert (res["expert_return"], res["random_return"]) == (3000.0, 16.0)
     assert res["normalized_score"] == pytest.approx((res["return"] - 16) / (3000 - 16))
     assert len(res["weights"]["corrupted"]) == 60 and np.isfinite(res["weights_auc_clean_vs_corrupted"])
-    assert (tmp_path / "out" / "Hopper-v5_own_iswbc_xfit_s0.json").exists()
+    assert (tmp_path / "out" / "Hopper-v5_own_iswbc_s0.json").exists()
 
 
 def test_own_data_benchmark_command_of_the_readme(tmp_path, monkeypatch, capsys):
