@@ -26,9 +26,11 @@ from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_n
 from test_demodice import chain_problem  # noqa: E402
 
 from lightning_iswbc import (  # noqa: E402
+    DemoDICE,
     DemoDICECallback,
     DiscriminatorCallback,
     ImportanceWeightedSampler,
+    PaperDiscriminator,
     batch_collate,
     make_union,
 )
@@ -91,7 +93,7 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=256, seed=3)
     cb: DiscriminatorCallback | DemoDICECallback
     if demodice:
-        cb = DemoDICECallback(expert, union, hidden_sizes=(16,), nu_hidden_sizes=(16,), batch_size=32, sampler=sampler)
+        cb = DemoDICECallback(expert, union, DemoDICE(hidden_sizes=(16,), nu_hidden_sizes=(16,)), sampler=sampler)
     elif mixture:
         est_m: RatioEstimator = MixtureActionRatio(folds=3, steps=20, refine_steps=20, rounds=1, batch_size=16,
                                                    hidden_sizes=(8,))  # fmt: skip
@@ -108,8 +110,8 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator=est, schedule="refresh",
                                    refresh_every_n_epochs=1, sampler=sampler)
     else:
-        cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule="joint", hidden_sizes=(16,),
-                                   batch_size=32, gradient_penalty="interpolates", sampler=sampler)
+        cb = DiscriminatorCallback(expert, union, PaperDiscriminator(hidden_sizes=(16,), gradient_penalty="interpolates"),
+                                   target_embedding="onehot", schedule="joint", sampler=sampler)
     draws = DrawRecorder(sampler)
     model = ChainRecorder() if demodice else RegressionRecorder() if mixture else Recorder()
     trainer = L.Trainer(
@@ -125,7 +127,7 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
         computed.extend(batch["index"].tolist())
         return batch["index"].float()
 
-    gathered = cb._over_union(record, 50)
+    gathered = cb.context(model).over_union(record, 50)
     torch.save(
         {
             "computed": computed,
@@ -135,7 +137,7 @@ def main(out: Path, max_epochs: int, ckpt: str | None) -> None:
             "draws": draws.draws,
             "params": [p.detach().clone() for p in model.parameters()],
             "disc": [] if cb.discriminator is None else [p.detach().clone() for p in cb.discriminator.parameters()]
-            + ([p.detach().clone() for p in cb.nu.parameters()] if isinstance(cb, DemoDICECallback) and cb.nu else []),
+            + ([p.detach().clone() for p in cb.rule.nu.parameters()] if isinstance(cb, DemoDICECallback) and cb.rule.nu else []),
         },
         out / f"rank{trainer.global_rank}.pt",
     )

@@ -49,30 +49,41 @@ def test_make_target_embedding_errors() -> None:
     assert make_target_embedding("random_projection", num_classes=4).out_dim == 512
 
 
-def test_in_sample_discriminator_build_step_and_state() -> None:
-    from lightning_iswbc import InSampleDiscriminator
+def test_paper_discriminator_build_step_and_state() -> None:
+    from lightning_iswbc import PaperDiscriminator, make_union
+    from lightning_iswbc.estimators import FitContext
 
-    torch.manual_seed(123)
-    before = torch.rand(1)
-    a = InSampleDiscriminator.build(3, IdentityEmbedding(2), hidden_sizes=(8,), seed=5, gradient_penalty="interpolates")
-    torch.manual_seed(123)
-    assert torch.equal(torch.rand(1), before)  # the seeded build leaves the global RNG alone
-    b = InSampleDiscriminator.build(3, IdentityEmbedding(2), hidden_sizes=(8,), seed=5, gradient_penalty="interpolates")
-    assert all(torch.equal(p, q) for p, q in zip(a.network.parameters(), b.network.parameters()))
     g = torch.Generator().manual_seed(0)
     xe, ye = torch.randn(16, 3, generator=g) + 2, torch.randn(16, 2, generator=g)
     xu, yu = torch.randn(16, 3, generator=g), torch.randn(16, 2, generator=g)
-    pre = a.logits(xu, yu).detach()
-    assert torch.equal(a.step(xe, ye, xu, yu), pre)  # the step returns the union logits before its update
-    assert not torch.equal(a.logits(xu, yu), pre) and a.num_steps == 1
+    ctx = FitContext(make_union({"obs": xe, "action": ye}, {"obs": xu, "action": yu}), seed=5)
+    e, u = {"obs": xe, "action": ye}, {"obs": xu, "action": yu}
+    torch.manual_seed(123)
+    before = torch.rand(1)
+    a = PaperDiscriminator(hidden_sizes=(8,), gradient_penalty="interpolates")
+    a.prepare(ctx)
+    torch.manual_seed(123)
+    assert torch.equal(torch.rand(1), before)  # the seeded build leaves the global RNG alone
+    b = PaperDiscriminator(hidden_sizes=(8,), gradient_penalty="interpolates")
+    b.prepare(ctx)
+    assert all(torch.equal(p, q) for p, q in zip(a.network_.parameters(), b.network_.parameters()))  # type: ignore[union-attr]
+    pre = a.logits(ctx, u).detach()
+    assert torch.equal(a.step(ctx, e, u), pre)  # the step returns the union logits before its update
+    assert not torch.equal(a.logits(ctx, u), pre) and a.num_steps == 1
     for _ in range(200):
-        a.step(xe, ye, xu, yu)
-    assert a.logits(xe, ye).mean() > a.logits(xu, yu).mean() + 0.5  # expert is high (0.62 apart here)
+        a.step(ctx, e, u)
+    assert a.logits(ctx, e).mean() > a.logits(ctx, u).mean() + 0.5  # expert is high
     b.load_state_dict(copy.deepcopy(a.state_dict()))  # as a checkpoint would: no tensor shared with a
-    assert b.num_steps == 201 and torch.equal(b.logits(xu, yu), a.logits(xu, yu))
-    a.step(xe, ye, xu, yu), b.step(xe, ye, xu, yu)  # the optimiser state came along too
-    assert torch.equal(b.logits(xu, yu), a.logits(xu, yu))
+    assert b.num_steps == 201 and torch.equal(b.logits(ctx, u), a.logits(ctx, u))
+    a.step(ctx, e, u), b.step(ctx, e, u)  # the optimiser state came along too
+    assert torch.equal(b.logits(ctx, u), a.logits(ctx, u))
     with pytest.raises(FloatingPointError, match="discriminator loss became"):
-        a.step(xe * float("nan"), ye, xu, yu)
+        a.step(ctx, {"obs": xe * float("nan"), "action": ye}, u)
     with pytest.raises(ValueError, match="gradient_penalty"):
-        InSampleDiscriminator(a.network, gradient_penalty="both")  # type: ignore[arg-type]
+        PaperDiscriminator(gradient_penalty="both")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="a ready `network` was given"):
+        PaperDiscriminator(hidden_sizes=(4,), network=a.network_)
+    # A given network is copied: the estimator can be cloned and refitted.
+    c = PaperDiscriminator(network=a.network_)
+    c.prepare(ctx)
+    assert c.network_ is not a.network_ and torch.equal(c.logits(ctx, u), a.logits(ctx, u))

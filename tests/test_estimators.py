@@ -12,8 +12,10 @@ from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_n
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, batch_collate, make_union, weighted_mean
+import lightning_iswbc
+from lightning_iswbc import DiscriminatorCallback, OneHotEmbedding, WeightResult, batch_collate, make_union
 from lightning_iswbc.estimators import (
+    AutoEstimator,
     ConditionalRatio,
     CrossFitDiscriminator,
     EnsembleMLP,
@@ -22,6 +24,7 @@ from lightning_iswbc.estimators import (
     FitContext,
     FoldSplit,
     MixtureActionRatio,
+    PaperDiscriminator,
     ProductRatio,
     RatioEstimator,
     fit_label_channel,
@@ -29,26 +32,11 @@ from lightning_iswbc.estimators import (
 )
 
 
-class NullLearner(L.LightningModule):
-    """Trains nothing: the tests look at the weights the callback fits before training."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.p = torch.nn.Parameter(torch.zeros(1))
-
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        return weighted_mean(self.p.expand(len(batch["index"])) ** 2, batch)
-
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.SGD(self.parameters(), lr=0.0)
-
-
-def fit_weights(expert: dict, supp: dict, estimator, bad=None, **kw) -> DiscriminatorCallback:  # type: ignore[no-untyped-def]
-    union = make_union(expert, supp, is_corrupted=bad)
-    cb = DiscriminatorCallback(expert, union, estimator=estimator, **kw)
-    trainer = quiet_trainer(max_epochs=1, limit_train_batches=1, callbacks=[cb])
-    trainer.fit(NullLearner(), DataLoader(union, batch_size=32, collate_fn=batch_collate))
-    return cb
+def fit_weights(expert: dict, supp: dict, estimator, bad=None, num_classes=None, **kw) -> WeightResult:  # type: ignore[no-untyped-def]
+    """The library call, labelled for the tests (``num_classes`` fixes a one-hot embedding's size)."""
+    if num_classes is not None:
+        kw["target_embedding"] = OneHotEmbedding(num_classes)
+    return lightning_iswbc.fit_weights(expert, supp, estimator, is_corrupted=bad, **kw)
 
 
 def test_fold_split_is_balanced_and_draws_only_outside_the_fold() -> None:
@@ -104,7 +92,7 @@ def test_out_of_fold_weights_do_not_depend_on_their_own_fold(name: str) -> None:
                                          channel=False)  # fmt: skip
 
     cb = fit_weights(expert, supp, estimator(), target_embedding="onehot", num_classes=2)
-    split = FoldSplit(240, folds=4, seed=cb.seed + 7919 * (1 if name == "crossfit" else 3))
+    split = FoldSplit(240, folds=4, seed=0 + 7919 * (1 if name == "crossfit" else 3))
     fold0 = split.fold == 0
     # Change the labels of fold 0's supplementary samples: only fold 0's own members saw them
     # as input, and member 0, the one that weights fold 0, never trained on them.
@@ -144,8 +132,8 @@ def test_trusted_points_get_their_true_ratio_with_a_small_trusted_set() -> None:
     ratio = float(w[:n_e].mean() / true[:n_e].mean())
     assert 0.75 <= ratio <= 1.25, ratio
     # The paper's in-sample discriminator, same budget, inflates the trusted points' weights.
-    paper = fit_weights(expert, supp, "paper", target_embedding="identity", schedule="pretrain", pretrain_steps=3000,
-                        hidden_sizes=(32, 32), batch_size=128, optimizer_kwargs={"lr": 3e-3})
+    paper = fit_weights(expert, supp, PaperDiscriminator(steps=3000, hidden_sizes=(32, 32), batch_size=128,
+                                                         optimizer_kwargs={"lr": 3e-3}), target_embedding="identity")
     wp = paper.weights
     assert wp is not None
     assert float(wp[:n_e].mean() / true[:n_e].mean()) > 1.25 * ratio
@@ -157,7 +145,7 @@ def test_factorised_finds_label_noise_and_reports_honest_diagnostics(channel: bo
     est = FactorisedClassifierRatio(folds=4, steps=150, refine_steps=150, rounds=1, batch_size=32, hidden_sizes=(16,),
                                     channel=channel)  # fmt: skip
     cb = fit_weights(expert, supp, est, bad=bad, target_embedding="onehot", num_classes=2)
-    m = cb.weight_metrics()
+    m = cb.metrics()
     assert m["weights/auc_clean_vs_corrupted"] > 0.9
     d = est.diagnostics
     common = {"disc/heldout_trusted_logloss", "disc/rounds_kept", "disc/memorisation", "disc/temperature_expert"}
@@ -253,7 +241,7 @@ def test_residual_conditional_ratio_finds_wrong_actions_away_from_the_trusted_st
     ratio = {}
     for residual in (False, True):
         m = fit_weights(expert, supp, ConditionalRatio(residual=residual, **kw), bad=bad,
-                        target_embedding="identity").weight_metrics()  # fmt: skip
+                        target_embedding="identity").metrics()  # fmt: skip
         ratio[residual] = m["weights/mean_corrupted"] / m["weights/mean_clean"]
     assert ratio[True] < 0.6 and ratio[True] < ratio[False] - 0.1
 
@@ -278,7 +266,7 @@ def run_resumable(out: Path, epochs: int, schedule: str, ckpt: Path | None = Non
            ConditionalRatio(folds=3, steps=30, batch_size=16, hidden_sizes=(8,), residual=name == "residual"))  # fmt: skip
     emb = "identity" if continuous else "onehot"
     cb = DiscriminatorCallback(expert, union, target_embedding=emb, estimator=est, schedule=schedule,
-                               refresh_every_n_epochs=2)  # fmt: skip
+                               refresh_every_n_epochs=2 if schedule == "refresh" else None)  # fmt: skip
     model = TinyRegressor() if continuous else TinyClassifier()
     loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, shuffle=False)
     trainer = quiet_trainer(max_epochs=epochs, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
@@ -304,28 +292,27 @@ def test_estimator_resume_is_exact(tmp_path: Path, schedule: str, name: str) -> 
 def test_estimator_options_are_checked() -> None:
     expert, supp, _ = label_noise_problem(n_e=8, n_s=16)
     union = make_union(expert, supp)
-    with pytest.raises(ValueError, match="configure the paper's in-sample discriminator"):
-        DiscriminatorCallback(expert, union, estimator="factorised", gradient_penalty="points")
-    with pytest.raises(ValueError, match="should be one of"):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'gradient_penalty'"):
+        DiscriminatorCallback(expert, union, estimator="factorised", gradient_penalty="points")  # type: ignore[call-arg]
+    with pytest.raises(ValueError, match="unknown estimator 'magic': choose one of auto, paper"):
         DiscriminatorCallback(expert, union, estimator="magic")
     with pytest.raises(ValueError, match="from the same expert set"):
         DiscriminatorCallback({k: v[:4] for k, v in expert.items()}, union, estimator="crossfit")
-    with pytest.warns(UserWarning, match="so estimator='paper' is used"):
-        cb = DiscriminatorCallback(expert, union, schedule="pretrain", pretrain_steps=5)
-    assert cb.estimator == "paper"
-    assert DiscriminatorCallback(expert, union, schedule="joint").estimator == "paper"
-    assert DiscriminatorCallback(expert, union, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
-    assert DiscriminatorCallback(expert, union).estimator.name == "conditional"  # type: ignore[union-attr]
-    # Continuous targets whose samples mark episode starts: the episode-pooled mixture.
-    starts = {"is_init": torch.arange(len(expert["obs"])) % 4 == 0}
-    episodic = make_union({**expert, **starts}, {**supp, "is_init": torch.arange(len(supp["obs"])) % 4 == 0})
-    est = DiscriminatorCallback({**expert, **starts}, episodic).estimator
+    assert isinstance(DiscriminatorCallback(expert, union, schedule="joint").estimator, PaperDiscriminator)
+    assert isinstance(DiscriminatorCallback(expert, union).estimator, AutoEstimator)
+    # What "auto" picks, by the data's kind.
+    ctx = FitContext(union, target_embedding="onehot")
+    assert AutoEstimator().choose(ctx) == "factorised"
+    cont_e, cont_s, _ = action_noise_problem(n_e=8, n_s=16)
+    assert AutoEstimator().choose(FitContext(make_union(cont_e, cont_s))) == "conditional"
+    starts = {"is_init": torch.arange(len(cont_e["obs"])) % 4 == 0}
+    episodic = make_union({**cont_e, **starts}, {**cont_s, "is_init": torch.arange(len(cont_s["obs"])) % 4 == 0})
+    est = make_estimator(AutoEstimator().choose(FitContext(episodic)))
     assert isinstance(est, EpisodePooled) and est.strength == "auto" and est.name == "mixture+episodes"
     assert isinstance(est.inner, MixtureActionRatio) and est.inner.outlier == "auto"
     # The small, quick heads of the default (the cost target), not the estimator's own defaults.
     assert (est.inner.hidden_sizes, est.inner.steps, est.inner.refine_steps, est.inner.rounds) == ((64, 64), 300, 500, 2)
-    assert est.statistic == "auto"  # pooled towards each episode's median weight where it stands for the episode
-    assert DiscriminatorCallback({**expert, **starts}, episodic, target_embedding="onehot").estimator.name == "factorised"  # type: ignore[union-attr]
+    assert est.statistic == "auto"
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         ConditionalRatio(marginal_power=2.0)
     # A name with options, as a command line writes it.
@@ -339,6 +326,44 @@ def test_estimator_options_are_checked() -> None:
         make_estimator("conditional@marginal_power=half")
     with pytest.raises(ValueError, match="`marginal_power` should be in"):
         make_estimator("conditional@marginal_power=-1")
+    # An unknown option names the valid ones; an option given twice, differently, is refused.
+    with pytest.raises(ValueError, match="has no option 'hidden'; its options are marginal_power, max_log_ratio"):
+        make_estimator("conditional@hidden=8")
+    with pytest.raises(ValueError, match="has no option 'bogus'"):
+        make_estimator("paper", bogus=1)
+    with pytest.raises(ValueError, match="'folds' is given twice with different values: 3"):
+        make_estimator("conditional@folds=3", folds=5)
+    assert make_estimator("conditional@folds=3", folds=3).folds == 3  # type: ignore[attr-defined]
+    assert isinstance(make_estimator("paper"), PaperDiscriminator)
+
+
+def test_estimators_follow_the_parameter_conventions() -> None:
+    """Constructors store their arguments by name; get_params/clone round-trip; learned state is apart."""
+    for name in ("paper", "crossfit", "conditional", "factorised", "mixture", "auto"):
+        est = make_estimator(name)
+        params = est.get_params()
+        assert list(params) == est.param_names()
+        clone = est.clone()
+        assert type(clone) is type(est) and clone is not est and clone.get_params().keys() == params.keys()
+        assert repr(clone) == repr(est)
+    est = make_estimator("conditional@folds=3@hidden_sizes=8")
+    assert repr(est) == "ConditionalRatio(folds=3, hidden_sizes=(8,))"
+    est.set_params(folds=4)
+    assert est.get_params()["folds"] == 4
+    with pytest.raises(ValueError, match="has no parameter 'nope'"):
+        est.set_params(nope=1)
+    pooled = make_estimator("mixture@pool_episodes=auto@steps=7")
+    assert pooled.clone().inner.steps == 7  # type: ignore[attr-defined]
+    product = make_estimator("conditional*mixture")
+    assert [p.name for p in product.clone().parts] == ["conditional", "mixture"]  # type: ignore[attr-defined]
+    # A fitted estimator's learned state round-trips through state_dict; its parameters do not change.
+    expert, supp, _ = label_noise_problem(n_e=20, n_s=60)
+    fitted = fit_weights(expert, supp, "paper@steps=5@hidden_sizes=8", target_embedding="onehot").estimator
+    again = fit_weights(expert, supp, "paper@steps=0@hidden_sizes=8", target_embedding="onehot").estimator
+    again.load_state_dict(fitted.state_dict())
+    assert again.num_steps == 5 and again.steps == 0  # type: ignore[attr-defined]
+    for a, b in zip(again.network_.parameters(), fitted.network_.parameters()):  # type: ignore[attr-defined]
+        assert torch.equal(a, b)
 
 
 def test_factorised_on_continuous_targets_says_what_to_use() -> None:
@@ -377,7 +402,7 @@ def test_mixture_finds_random_actions_with_honest_trusted_weights(shift: float, 
     expert, supp, bad = action_noise_problem(n_e=40, n_s=1200, seed=1, shift=shift)
     est = MixtureActionRatio(folds=4, steps=300, refine_steps=300, rounds=2, batch_size=64, hidden_sizes=(32, 32), dof=dof)
     cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
-    m = cb.weight_metrics()
+    m = cb.metrics()
     assert m["weights/auc_clean_vs_corrupted"] > 0.95
     # The share is overestimated by 0.05-0.07 on this problem (seeds 1-3, with and without the fused
     # Adam), rougher where the noise sits at states of its own (0.40 for 0.32 here).
@@ -437,7 +462,7 @@ def test_mixture_outlier_share_keeps_clean_actions_with_one_bad_dimension() -> N
         ws = w[60:]
         kept[outlier] = float((ws[hard] > 0.5 * w.max()).float().mean())
         assert float((ws[bad] > 0.5 * w.max()).float().mean()) < 0.05  # the uniform actions stay dropped
-        auc[outlier] = cb.weight_metrics()["weights/auc_clean_vs_corrupted"]
+        auc[outlier] = cb.metrics()["weights/auc_clean_vs_corrupted"]
     assert kept[0.0] < 0.2 and kept[0.1] > 0.7  # measured: 0.02 and 0.86
     assert kept["auto"] > 0.6 and auc["auto"] > 0.95  # measured: 0.74 and 0.98 (it chose 0.02)
     assert auc[0.0] < 0.95 < auc[0.1]  # measured: 0.90 and 0.98
@@ -475,7 +500,7 @@ def test_product_multiplies_its_parts_and_finds_noise_the_conditional_ratio_cann
     for name, est in [("conditional", ConditionalRatio(**cond_kw)), ("mixture", MixtureActionRatio(**mix_kw)),
                       ("product", ProductRatio(ConditionalRatio(**cond_kw), MixtureActionRatio(**mix_kw)))]:
         cb = fit_weights(expert, supp, est, bad=bad, target_embedding="identity")
-        metrics[name], weights[name], ests[name] = cb.weight_metrics(), cb.weights, est
+        metrics[name], weights[name], ests[name] = cb.metrics(), cb.weights, est
     # Each part is fitted as it is alone: the product's weights are theirs multiplied.
     torch.testing.assert_close(weights["product"], weights["conditional"] * weights["mixture"])
     # Measured: AUC 0.64 (conditional), 0.997 (mixture), 0.95 (product: the conditional ratio's
@@ -487,7 +512,7 @@ def test_product_multiplies_its_parts_and_finds_noise_the_conditional_ratio_cann
     assert est.parts[0].joint.folds == 3 and est.parts[1].outlier == 0.2  # type: ignore[attr-defined]
     diag = ests["product"].diagnostics
     assert diag["disc/mixture/outlier_share"] == 0.2 and "disc/joint_memorisation" in diag  # the first part's names kept
-    with pytest.raises(ValueError, match="should be one of"):
+    with pytest.raises(ValueError, match="unknown estimator .magic.: choose one of"):
         make_estimator("conditional*magic")
     with pytest.raises(ValueError, match="two or more"):
         ProductRatio(ConditionalRatio())
@@ -546,7 +571,7 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
     w = torch.tensor([1.0, 1.0, 1.0, 3.0, 2.0, 2.0, 0.5, 0.01, 0.01, 1.0])
     for strength in (1.0, 0.5):
         est = EpisodePooled(FixedRatio(w.log()), strength=strength)
-        cb = fit_weights(expert, supp, est, target_embedding="identity", clip_max=None, normalize=False)
+        cb = fit_weights(expert, supp, est, target_embedding="identity")
         assert cb.weights is not None
         means = torch.tensor([1.5] * 4 + [1.5] * 3 + [0.34] * 3)  # episode means, trusted and supplementary apart
         torch.testing.assert_close(cb.weights, (1 - strength) * w + strength * means)
@@ -554,7 +579,7 @@ def test_episode_pooling_gives_each_sample_its_episode_mean_weight() -> None:
     assert est.state_dict()["inner"]["fits"] == 0  # FixedRatio does not count; the wrapper's own count does
     # Towards the episode median: one stray high weight does not lift a noisy episode, one hole does not sink a clean one.
     med = EpisodePooled(FixedRatio(w.log()), statistic="median")
-    cb = fit_weights(expert, supp, med, target_embedding="identity", clip_max=None, normalize=False)
+    cb = fit_weights(expert, supp, med, target_embedding="identity")
     assert cb.weights is not None
     torch.testing.assert_close(cb.weights, torch.tensor([1.0] * 4 + [2.0] * 3 + [0.01] * 3))
     est_m = make_estimator("mixture@pool_episodes=1@pool_stat=median")
@@ -590,9 +615,9 @@ def test_episode_pooling_auto_statistic_takes_the_median_only_where_it_stands_fo
     for name, w_s, median in (("whole", whole, True), ("replay", replay, False)):
         w = torch.cat([torch.full((length,), 1.5), w_s])
         auto = EpisodePooled(FixedRatio(w.log()), statistic="auto")
-        cb = fit_weights(expert, supp, auto, target_embedding="identity", clip_max=None, normalize=False)
+        cb = fit_weights(expert, supp, auto, target_embedding="identity")
         want = EpisodePooled(FixedRatio(w.log()), statistic="median" if median else "mean")
-        ref = fit_weights(expert, supp, want, target_embedding="identity", clip_max=None, normalize=False)
+        ref = fit_weights(expert, supp, want, target_embedding="identity")
         assert cb.weights is not None and ref.weights is not None
         torch.testing.assert_close(cb.weights, ref.weights)
         assert auto.diagnostics["disc/pool_median"] == float(median), name
@@ -624,7 +649,7 @@ def test_episode_pooling_auto_pools_whole_episode_corruption_and_not_scattered_n
     for rule in ("auto", "r2"):
         for name, w_s in (("whole", whole), ("scattered", scattered), ("few", few)):
             est = EpisodePooled(FixedRatio(torch.cat([torch.ones(length), w_s]).log()), strength=rule)
-            fit_weights(expert, supp, est, target_embedding="identity", clip_max=None, normalize=False)
+            fit_weights(expert, supp, est, target_embedding="identity")
             lam[rule, name] = est.diagnostics["disc/episode_strength"]
     # Measured: 1 - 1/F 0.96, 0 and 0.76; R² 0.74, 0.03 and 0.31 (the one noisy episode's share of the variance).
     assert lam["auto", "whole"] > 0.9 and lam["auto", "scattered"] == 0.0 and lam["auto", "few"] > 0.7

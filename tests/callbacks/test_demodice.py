@@ -14,7 +14,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch import nn
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DemoDICECallback, batch_collate, make_union, weighted_mean
+from lightning_iswbc import DemoDICE, DemoDICECallback, batch_collate, make_union, weighted_mean
 from lightning_iswbc.functional import demodice_advantage, demodice_nu_loss, demodice_reward, demodice_weights
 
 
@@ -97,7 +97,9 @@ class TinyPolicy(L.LightningModule):
 
 
 def small_callback(expert: dict, union, **kwargs) -> DemoDICECallback:  # type: ignore[no-untyped-def]
-    return DemoDICECallback(expert, union, hidden_sizes=(32,), nu_hidden_sizes=(32,), **kwargs)
+    rule_keys = {"optimizer_kwargs", "nu_optimizer_kwargs", "init_key", "initial_states"}
+    rule = DemoDICE(hidden_sizes=(32,), nu_hidden_sizes=(32,), **{k: v for k, v in kwargs.items() if k in rule_keys})
+    return DemoDICECallback(expert, union, rule, **{k: v for k, v in kwargs.items() if k not in rule_keys})
 
 
 def test_batch_weights_are_demodice_weights_of_the_pre_update_networks() -> None:
@@ -108,11 +110,12 @@ def test_batch_weights_are_demodice_weights_of_the_pre_update_networks() -> None
     model = TinyPolicy()
     loader = DataLoader(union, batch_size=64, shuffle=True, collate_fn=batch_collate)
     quiet_trainer(max_epochs=1, callbacks=[cb]).fit(model, loader)
-    assert cb.nu is not None and cb.discriminator is not None
+    assert cb.rule.nu is not None and cb.discriminator is not None
     for b in model.seen[:3]:
         with torch.no_grad():
             r = cb.discriminator(b["obs"], b["action"])
-            adv = r + 0.99 * (1 - b["done"]) * cb.nu(b["next_obs"]).squeeze(-1) - cb.nu(b["obs"]).squeeze(-1)
+            nu = cb.rule.nu
+            adv = r + 0.99 * (1 - b["done"]) * nu(b["next_obs"]).squeeze(-1) - nu(b["obs"]).squeeze(-1)
             expected = torch.exp(adv - adv.max())
         torch.testing.assert_close(b["weight"], expected / expected.mean(), rtol=1e-5, atol=1e-6)
     # Union-wide weights exist after the epoch, with mean 1.
@@ -123,7 +126,7 @@ def test_demodice_prefers_clean_transitions() -> None:
     torch.manual_seed(0)
     expert, supp, bad = chain_problem()
     union = make_union(expert, supp, is_corrupted=bad)
-    cb = small_callback(expert, union, batch_size=64, optimizer_kwargs={"lr": 3e-3}, nu_optimizer_kwargs={"lr": 3e-3})
+    cb = small_callback(expert, union, optimizer_kwargs={"lr": 3e-3}, nu_optimizer_kwargs={"lr": 3e-3})
     loader = DataLoader(union, batch_size=64, shuffle=True, collate_fn=batch_collate)
     quiet_trainer(max_epochs=25, callbacks=[cb]).fit(TinyPolicy(), loader)
     m = cb.weight_metrics()
@@ -138,7 +141,7 @@ def test_demodice_needs_trajectory_data() -> None:
     with pytest.raises(KeyError, match="needs trajectory data.*'next_obs'"):
         DemoDICECallback(no_next, make_union(no_next, {k: v for k, v in supp.items() if k != "next_obs"}))
     with pytest.raises(ValueError, match="needs initial states"):
-        DemoDICECallback(expert, union, init_key=None)
+        DemoDICECallback(expert, union, DemoDICE(init_key=None))
     no_init = {**supp, "is_init": torch.zeros_like(supp["is_init"])}
     cb = small_callback({**expert, "is_init": torch.zeros_like(expert["is_init"])},
                         make_union({**expert, "is_init": torch.zeros_like(expert["is_init"])}, no_init))
@@ -147,7 +150,7 @@ def test_demodice_needs_trajectory_data() -> None:
     # Explicit initial states replace the flags.
     cb = small_callback(expert, union, init_key=None, initial_states=supp["obs"][:3])
     quiet_trainer(max_steps=2, callbacks=[cb]).fit(TinyPolicy(), DataLoader(union, batch_size=8, collate_fn=batch_collate))
-    assert cb.cost is not None and cb.cost.num_steps == 2
+    assert cb.rule.cost.num_steps == 2
 
 
 def run(out: Path, epochs: int, ckpt: Path | None = None) -> tuple[DemoDICECallback, TinyPolicy]:
@@ -168,8 +171,8 @@ def test_demodice_resume_is_exact(tmp_path: Path) -> None:
     cb_res, model_res = run(tmp_path / "res", 4, ckpt=tmp_path / "part" / "last.ckpt")
     assert cb_full.weights is not None and cb_res.weights is not None
     assert torch.equal(cb_full.weights, cb_res.weights)
-    for net in ("nu", "discriminator"):
-        for a, b in zip(getattr(cb_full, net).parameters(), getattr(cb_res, net).parameters()):
+    for net_full, net_res in ((cb_full.rule.nu, cb_res.rule.nu), (cb_full.discriminator, cb_res.discriminator)):
+        for a, b in zip(net_full.parameters(), net_res.parameters()):
             assert torch.equal(a, b)
     for a, b in zip(model_full.parameters(), model_res.parameters()):
         assert torch.equal(a, b)
@@ -194,7 +197,7 @@ def test_demodice_finds_initial_states_in_a_map_style_union() -> None:
     assert not hasattr(union, "tensors")
     cb = small_callback(expert, union, inference_batch_size=7)
     quiet_trainer(max_steps=2, callbacks=[cb]).fit(TinyPolicy(), DataLoader(union, batch_size=8, collate_fn=batch_collate))
-    assert cb._initial_states is not None
-    source, idx = cb._initial_states
+    assert cb.rule._s0 is not None
+    source, idx = cb.rule._s0
     # 2 expert + 4 supplementary trajectories of 5 steps: initial states at 0, 5, 10, ...
     assert source is union and idx.tolist() == [0, 5, 10, 15, 20, 25]

@@ -7,7 +7,7 @@ import torch
 from helpers import TinyClassifier, label_noise_problem, quiet_trainer
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DWBCCallback, batch_collate, make_union, weighted_mean
+from lightning_iswbc import DWBC, DWBCCallback, RandomProjectionEmbedding, batch_collate, make_union, weighted_mean
 from lightning_iswbc.functional import dwbc_discriminator_loss, dwbc_weights
 
 
@@ -30,7 +30,7 @@ def test_dwbc_callback_batch_reproduces_the_two_batch_loss() -> None:
     expert, supp, _ = label_noise_problem()
     union = make_union(expert, supp)
     # Learning rates 0: recomputing the weights after the step must give what the batch got.
-    cb = DWBCCallback(expert, union, target_embedding="onehot", update_every=1, optimizer_kwargs={"lr": 0.0})
+    cb = DWBCCallback(expert, union, DWBC(update_every=1, optimizer_kwargs={"lr": 0.0}), target_embedding="onehot")
     model = TinyClassifier(lr=0.0)
     loader = DataLoader(union, batch_size=32, shuffle=True, collate_fn=batch_collate)
     quiet_trainer(max_epochs=2, callbacks=[cb]).fit(model, loader)
@@ -76,19 +76,19 @@ def test_dwbc_needs_log_prob() -> None:
 def test_dwbc_random_projection_has_the_requested_dimension() -> None:
     expert, supp, _ = label_noise_problem()
     union = make_union(expert, supp)
-    cb = DWBCCallback(expert, union, target_embedding="random_projection", embedding_dim=16)
+    cb = DWBCCallback(expert, union, target_embedding=RandomProjectionEmbedding(2, dim=16))
     quiet_trainer(max_epochs=1, limit_train_batches=1, callbacks=[cb]).fit(
         TinyClassifier(), DataLoader(union, batch_size=32, collate_fn=batch_collate)
     )
     assert cb.discriminator is not None
     assert cb.discriminator.target_embedding.out_dim == 16
-    assert cb.discriminator.target_embedding.num_classes == 2  # inferred from the union's labels
+    assert cb.discriminator.target_embedding.num_classes == 2
 
 
 def test_dwbc_shared_backbone_reads_features_without_training_them() -> None:
     expert, supp, _ = label_noise_problem()
     union = make_union(expert, supp)
-    cb = DWBCCallback(expert, union, target_embedding="onehot", shared_backbone=True, update_every=1)
+    cb = DWBCCallback(expert, union, DWBC(update_every=1), target_embedding="onehot", shared_backbone=True)
     model = TinyClassifier(lr=0.0)  # the learner does not move: only the discriminator could
     before = [p.detach().clone() for p in model.body.parameters()]
     quiet_trainer(max_epochs=1, callbacks=[cb]).fit(model, DataLoader(union, batch_size=32, collate_fn=batch_collate))

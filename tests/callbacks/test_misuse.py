@@ -8,12 +8,12 @@ from helpers import TinyClassifier, label_noise_problem, quiet_trainer
 from torch import nn
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, batch_collate, make_union
+from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, PaperDiscriminator, batch_collate, make_union
 
 
 def callback(union, expert, **kw):  # type: ignore[no-untyped-def]
-    return DiscriminatorCallback(expert, union, target_embedding="onehot", estimator="paper", schedule="joint",
-                                 hidden_sizes=(8,), batch_size=16, **kw)  # fmt: skip
+    return DiscriminatorCallback(expert, union, PaperDiscriminator(hidden_sizes=(8,)), target_embedding="onehot",
+                                 schedule="joint", **kw)  # fmt: skip
 
 
 class IgnoresWeight(TinyClassifier):
@@ -78,7 +78,7 @@ def test_weight_metrics_of_a_callback_never_attached() -> None:
 def test_integer_labels_with_the_identity_embedding_point_to_onehot() -> None:
     expert, supp, _ = label_noise_problem()
     union = make_union(expert, supp)
-    cb = DiscriminatorCallback(expert, union, estimator="paper", schedule="joint", hidden_sizes=(8,))
+    cb = DiscriminatorCallback(expert, union, estimator="paper@hidden_sizes=8", schedule="joint")
     with pytest.raises(ValueError, match="integers.*target_embedding='onehot'"):
         quiet_trainer(max_steps=1, callbacks=[cb]).fit(TinyClassifier(), DataLoader(union, batch_size=16,
                                                                                      collate_fn=batch_collate))
@@ -95,8 +95,10 @@ SWAPPED = r"rank the union's trusted samples below its supplementary ones.*make_
 
 def fit_in_sample(expert, union, epochs: int = 1, **kw):  # type: ignore[no-untyped-def]
     """The paper's in-sample discriminator, fitted before training (and refitted every epoch)."""
-    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", estimator="paper", pretrain_steps=300,
-                               hidden_sizes=(32, 32), batch_size=64, refresh_every_n_epochs=1, **kw)  # fmt: skip
+    est = PaperDiscriminator(steps=300, hidden_sizes=(32, 32), batch_size=64)
+    if kw.get("schedule") == "refresh":
+        kw["refresh_every_n_epochs"] = 1
+    cb = DiscriminatorCallback(expert, union, est, target_embedding="onehot", **kw)
     loader = DataLoader(union, batch_size=64, shuffle=True, collate_fn=batch_collate)
     quiet_trainer(max_epochs=epochs, limit_train_batches=2, callbacks=[cb]).fit(TinyClassifier(), loader)
     return cb

@@ -10,7 +10,15 @@ from helpers import TinyClassifier, label_noise_problem, quiet_trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, ImportanceWeightedSampler, SeededShuffleSampler, batch_collate, make_union
+from lightning_iswbc import (
+    DiscriminatorCallback,
+    ImportanceWeightedSampler,
+    OneHotEmbedding,
+    PaperDiscriminator,
+    SeededShuffleSampler,
+    batch_collate,
+    make_union,
+)
 
 
 def run(out: Path, epochs: int, schedule: str, resampling: bool, ckpt: Path | None = None,  # type: ignore[no-untyped-def]
@@ -18,8 +26,10 @@ def run(out: Path, epochs: int, schedule: str, resampling: bool, ckpt: Path | No
     expert, supp, bad = label_noise_problem()
     union = make_union(expert, supp, is_corrupted=bad)
     sampler = ImportanceWeightedSampler(torch.ones(len(union)), num_samples=192, seed=1) if resampling else None
-    cb = DiscriminatorCallback(expert, union, target_embedding="onehot", schedule=schedule, pretrain_steps=30,
-                               hidden_sizes=(16,), batch_size=32, gradient_penalty="interpolates", sampler=sampler)
+    joint = schedule == "joint"
+    est = PaperDiscriminator(steps=None if joint else 30, batch_size=None if joint else 32, hidden_sizes=(16,),
+                             gradient_penalty="interpolates")
+    cb = DiscriminatorCallback(expert, union, est, target_embedding="onehot", schedule=schedule, sampler=sampler)
     model = TinyClassifier()
     order = SeededShuffleSampler(len(union), seed=5) if shuffle else sampler
     loader = DataLoader(union, batch_size=32, collate_fn=batch_collate, sampler=order, shuffle=False)
@@ -36,8 +46,7 @@ def test_resume_is_exact(tmp_path: Path, schedule: str, resampling: bool) -> Non
     cb_res, model_res, s_res = run(tmp_path / "res", 4, schedule, resampling, ckpt=tmp_path / "part" / "last.ckpt")
     assert cb_full.weights is not None and cb_res.weights is not None
     assert torch.equal(cb_full.weights, cb_res.weights)
-    assert cb_res.in_sample is not None and cb_full.in_sample is not None
-    assert cb_res.in_sample.num_steps == cb_full.in_sample.num_steps
+    assert cb_res.estimator.num_steps == cb_full.estimator.num_steps > 0
     for a, b in zip(model_full.parameters(), model_res.parameters()):
         assert torch.equal(a, b)
     for a, b in zip(cb_full.discriminator.parameters(), cb_res.discriminator.parameters()):  # type: ignore[union-attr]
@@ -54,8 +63,8 @@ def test_resume_with_other_data_is_refused_by_name(tmp_path: Path, change: str) 
 
     def fit(e: dict, s: dict, out: Path, ckpt: Path | None = None) -> None:
         union = make_union(e, s)
-        cb = DiscriminatorCallback(e, union, target_embedding="onehot", num_classes=2, schedule="joint",
-                                   hidden_sizes=(8,), batch_size=16)  # fmt: skip
+        cb = DiscriminatorCallback(e, union, "paper@hidden_sizes=8", target_embedding=OneHotEmbedding(2),
+                                   schedule="joint")  # fmt: skip
         trainer = quiet_trainer(max_epochs=1, callbacks=[cb, ModelCheckpoint(dirpath=out, save_last=True)],
                                 enable_checkpointing=True)  # fmt: skip
         trainer.fit(TinyClassifier(), DataLoader(union, batch_size=32, collate_fn=batch_collate), ckpt_path=ckpt)
