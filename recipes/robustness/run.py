@@ -32,12 +32,17 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import lightning as L
 import torch
+from torch.utils.data import DataLoader
 
+from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, WeightPostprocess, batch_collate, fit_weights, make_union
+from lightning_iswbc.estimators import make_estimator
 from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, load_runs, run_grid
 from recipes.common.progress import quiet_lightning
 from recipes.common.results import write_csv, write_markdown
+from recipes.digits.run import Classifier
 from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
@@ -114,9 +119,6 @@ class Mode:
 def _callback(trusted: dict, union: Any, method: str, cfg: Config, seed: int) -> Any:
     """The training-time weighting: ``DiscriminatorCallback`` with the default estimator fitted before
     training, or the paper's (on the classifier's features, refitted every 10 epochs, or on pixels, once)."""
-    from lightning_iswbc import DiscriminatorCallback, WeightPostprocess
-    from lightning_iswbc.estimators import make_estimator
-
     post = WeightPostprocess(clip_max=cfg.clip_max, delta=cfg.delta)
     if method == "iswbc":
         return DiscriminatorCallback(trusted, union, cfg.default, target_embedding="onehot", postprocess=post, seed=seed)
@@ -129,20 +131,12 @@ def _callback(trusted: dict, union: Any, method: str, cfg: Config, seed: int) ->
 
 def _fit_weights(trusted: dict, supp: dict, estimator: str, is_corrupted: torch.Tensor, seed: int) -> torch.Tensor:
     """Weight-only: ``fit_weights``' union weights (trusted first), raw ratios (no clip, no δ)."""
-    from lightning_iswbc import fit_weights
-
     return fit_weights(trusted, supp, estimator, target_embedding="identity", is_corrupted=is_corrupted, seed=seed).weights
 
 
 # ---------------------------------------------------------------------------- runs
 def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any]:
     """One (digits cell, method, seed): test accuracy and, for ISW-BC, its weights' quality."""
-    import lightning as L
-    from torch.utils.data import DataLoader
-
-    from lightning_iswbc import TensorDictDataset, batch_collate, make_union
-    from recipes.digits.run import Classifier
-
     d = corruptions.make(cell, seed)
     callbacks: list[L.Callback] = []
     if method == "bc":

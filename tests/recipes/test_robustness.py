@@ -188,3 +188,5 @@ def test_suite_runs_tiny_writes_its_table_and_the_report_regenerates_from_run_fi
     capsys.readouterr()
     main(cmd[3:])
     assert "0 runs to do, 12 done already" in capsys.readouterr().out
+    for noise in ("GPU available", "Tip", "Trainer.fit"):  # one quiet view: none of Lightning's banners
+        assert noise not in proc.stdout + proc.stderr, noise
