@@ -43,14 +43,15 @@ from recipes.common.loggers import describe
 from recipes.common.progress import quiet_lightning
 from recipes.common.results import Stat, paired_report, pivot, write_csv, write_markdown
 
-# MsPacman, bc,nbcu,iswbc, both settings: ≈ 17 min of one core.
+# MsPacman, bc,nbcu,iswbc_paper, both settings: ≈ 17 min of one core.
 SMALL = dict(steps=2000, batch_size=32, first=None, eval_episodes=5, eval_max_steps=2000)
 PAPER = dict(steps=200_000, batch_size=256, first=100_000, eval_episodes=10, eval_max_steps=27_000)  # Appendix H.1.2
 # MinAtar (10x10 states, a ~130k-parameter CNN): BC on the expert checkpoint alone reached the expert's
 # greedy score on Breakout (14.05 against 13.65) and 71% of it on SpaceInvaders at this budget (README);
 # evaluation as the DQN's greedy scores in scores.json (20 episodes of at most 10k steps).
 MINATAR = dict(steps=10_000, batch_size=128, first=None, eval_episodes=20, eval_max_steps=10_000)
-MINATAR_METHODS = "bc,nbcu,iswbc,iswbc_xfit,demodice,dwbc,oracle"
+ALE_METHODS = "bc,nbcu,iswbc_paper,iswbc"
+MINATAR_METHODS = "bc,nbcu,iswbc_paper,iswbc,demodice,dwbc,oracle"
 # The paper's Table 3 (raw scores), for the README's side-by-side table.
 PAPER_TABLE3 = {
     "Random": {"Alien": -228, "MsPacman": 307, "Phoenix": 761, "Qbert": 164, "SpaceInvaders": 148},
@@ -195,7 +196,7 @@ class Grid:
         suite: ``ale`` (84x84 Atari) or ``minatar`` (10x10xC MinAtar).
         games: default MsPacman (ale), breakout (minatar).
         settings: ``full_replay`` and/or ``noisy_expert``.
-        methods: default bc,nbcu,iswbc (ale), bc,nbcu,iswbc,iswbc_xfit,demodice,dwbc,oracle (minatar).
+        methods: default bc,nbcu,iswbc_paper,iswbc (ale), bc,nbcu,iswbc_paper,iswbc,demodice,dwbc,oracle (minatar).
         seeds: one run per seed.
         data: one replay directory per game (default runs/atari_data, data/minatar with --suite minatar).
         paper: paper scale (ALE): batch 256, 200k steps, 100k transitions, 10 episodes.
@@ -227,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     if minatar and grid.paper:
         cli.error("--paper is the ALE paper's scale; with --suite minatar pass --steps/--batch-size")
     games = list(grid.games or (("breakout",) if minatar else ("MsPacman",)))
-    methods = list(grid.methods or (MINATAR_METHODS if minatar else "bc,nbcu,iswbc").split(","))
+    methods = list(grid.methods or (MINATAR_METHODS if minatar else ALE_METHODS).split(","))
     for m in methods:
         if m not in METHODS:
             cli.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")

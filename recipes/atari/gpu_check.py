@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     _write(path, result)
     torch.manual_seed(0)
     data = _fake_data(per_buffer, num_actions=9)
-    grid = [(m, synth, mode) for mode in (None, "default") for m in ("nbcu", "iswbc") for synth in (False, True)]
+    grid = [(m, synth, mode) for mode in (None, "default") for m in ("nbcu", "iswbc_paper") for synth in (False, True)]
     if cuda:
         grid += [("nbcu", True, "reduce-overhead"), ("nbcu", False, "reduce-overhead")]
     for method, synth, mode in grid:
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
     del data
 
     # The paper configuration, for the time that is left.
-    cfg = Config(method="iswbc", setting="noisy_expert", steps=200_000, batch_size=256 if not smoke else batch,
+    cfg = Config(method="iswbc_paper", setting="noisy_expert", steps=200_000, batch_size=256 if not smoke else batch,
                  first=100_000, accelerator=accelerator, num_workers=0 if smoke else args.num_workers)  # fmt: skip
     t0 = time.perf_counter()
     try:

@@ -63,14 +63,14 @@ def measure(
     compile_mode: str | None = None,
     warmup: int = 3,
 ) -> float:
-    """Policy steps per second of ``method`` (bc, nbcu, iswbc), over ``steps`` timed steps.
+    """Policy steps per second of ``method`` (bc, nbcu, iswbc_paper), over ``steps`` timed steps.
 
     ``compile_mode``: ``None`` (eager) or a ``torch.compile`` mode (``default``,
     ``reduce-overhead``, ``max-autotune``) for the policy's CNN torso, compiled in place;
     the ``warmup`` steps before the clock starts absorb the compilation.
     """
     cfg = Config(method=method, batch_size=batch_size, steps=steps + warmup)
-    policy = AtariPolicy(data.num_actions, l2=1e-4 if method == "iswbc" else 0.0)
+    policy = AtariPolicy(data.num_actions, l2=1e-4 if method.startswith("iswbc") else 0.0)
     if compile_mode is not None:
         policy.encoder.compile(mode=compile_mode)
     clock = _Clock(warmup=warmup)
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--steps", type=int, default=20, help="timed steps per measurement")
     p.add_argument("--per-buffer", type=int, default=2000, help="transitions per replay buffer (5 buffers)")
-    p.add_argument("--methods", default="nbcu,iswbc")
+    p.add_argument("--methods", default="nbcu,iswbc_paper")
     p.add_argument("--accelerator", default="auto")
     p.add_argument("--compile", action="store_true", help="also time the policy with a torch.compile'd CNN torso")
     p.add_argument("--compile-mode", default="default", help="torch.compile mode (reduce-overhead: CUDA graphs)")

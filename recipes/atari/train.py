@@ -6,10 +6,13 @@ Reads top to bottom: the config, the network, the LightningModule, the method ta
 
 - ``bc``: expert transitions only;
 - ``nbcu``: the union, every weight 1;
-- ``iswbc``: the union, weights from :class:`~lightning_iswbc.DiscriminatorCallback` on
-  the policy's own 512-d features (shared backbone, gradient stopped), the action as a
-  frozen random projection of its one-hot code, joint schedule, clipped weights;
-- ``iswbc_cnn``: the same with a separate CNN discriminator (the paper's Figure 12 ablation);
+- ``iswbc_paper``: the union, weights from :class:`~lightning_iswbc.DiscriminatorCallback` with
+  the paper's discriminator on the policy's own 512-d features (shared backbone, gradient
+  stopped), the action as a frozen random projection of its one-hot code, joint schedule,
+  clipped weights;
+- ``iswbc_paper_cnn``: the same with a separate CNN discriminator (the paper's Figure 12 ablation);
+- ``iswbc``: the union, weights from the library's default estimator for discrete actions on the
+  flattened frames (``--estimator``), fitted before training;
 - ``demodice`` / ``dwbc``: the package's ``DemoDICECallback`` / ``DWBCCallback`` on the
   policy's features (shared backbone), the action as the same random projection;
 - ``oracle`` (noisy expert only): NBCU on the clean buffers, the corrupted checkpoint left out.
@@ -43,11 +46,13 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from lightning_iswbc import (
-    DemoDICECallback,
+    DWBC,
+    DemoDICE,
     Discriminator,
-    DiscriminatorCallback,
-    DWBCCallback,
+    OneHotEmbedding,
+    PaperDiscriminator,
     RandomProjectionEmbedding,
+    WeightingCallback,
     batch_collate,
     weighted_mean,
 )
@@ -55,8 +60,9 @@ from recipes.atari.envs import MAX_EPISODE_STEPS, evaluate
 from recipes.atari.replay import STACK, ReplayData, SplitBatchSampler, load_setting
 from recipes.common.grid import run_single
 from recipes.common.loggers import finish, make_logger
+from recipes.common.methods import make_weighting
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_cnn", "iswbc_xfit", "demodice", "dwbc", "oracle")
+METHODS = ("bc", "nbcu", "iswbc_paper", "iswbc_paper_cnn", "iswbc", "demodice", "dwbc", "oracle")
 SUITES = ("ale", "minatar")
 
 
@@ -102,9 +108,9 @@ class Config:
     progress_bar: bool = False
     """Lightning's progress bar for this run."""
     extra: dict = field(default_factory=dict)
-    """Extra keyword arguments for the DemoDICE / DWBC callbacks."""
+    """Extra keyword arguments for DemoDICE's / DWBC's rule (``DemoDICE(...)``, ``DWBC(...)``)."""
     estimator: str = "factorised"
-    """``iswbc_xfit``: the cross-fitted ratio estimator on the flattened frames, with options as
+    """``iswbc``: the cross-fitted ratio estimator on the flattened frames, with options as
     ``make_estimator`` reads them (``factorised@steps=200@rounds=1``); the default is the library's
     for discrete actions (classifier heads, label-noise channel)."""
 
@@ -201,49 +207,38 @@ class AtariPolicy(L.LightningModule):
 
 
 # --------------------------------------------------------------------------- methods
-def weighting_callback(cfg: Config, data: ReplayData) -> L.Callback | None:
-    """The callback that makes ``cfg.method`` out of the plain module (``None`` for BC/NBCU)."""
+def weighting_callback(cfg: Config, data: ReplayData) -> WeightingCallback | None:
+    """The callback that makes ``cfg.method`` out of the plain module (``None`` for BC/NBCU/oracle)."""
     noisy = cfg.setting == "noisy_expert"
     # The action's random projection and the noisy-setting head are sized by the policy's features:
     # the paper's 512 and (1024, 1024) on the Nature CNN's 512, a quarter of that on MinAtar's 128.
     emb = feature_dim(cfg.suite)
     hidden = cfg.hidden_sizes if cfg.hidden_sizes is not None else ((2 * emb, 2 * emb) if noisy else ())
     clip_min = cfg.clip_min if cfg.clip_min is not None else (0.2 if noisy else 0.0)
-    common = dict(input_key="obs", target_key="action", batch_size=cfg.batch_size, seed=cfg.seed)
-    if cfg.method == "iswbc":
-        return DiscriminatorCallback(
-            data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=emb, hidden_sizes=hidden, shared_backbone=True, schedule="joint", estimator="paper",
-            clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
-        )  # fmt: skip
-    if cfg.method == "iswbc_cnn":
+    projection = RandomProjectionEmbedding(data.num_actions, emb, seed=cfg.seed)
+    method, features = cfg.method, {"target_embedding": projection, "shared_backbone": True}
+    paper = {"schedule": "joint", "postprocess": {"clip_max": cfg.clip_max, "clip_min": clip_min}}
+    if method == "iswbc_paper":
+        paper |= {"estimator": PaperDiscriminator(hidden_sizes=hidden, optimizer_kwargs={"lr": cfg.lr}), **features}
+    elif method == "iswbc_paper_cnn":  # the paper's estimator on a separate CNN of its own
         torch.manual_seed(cfg.seed + 1)
-        disc = Discriminator(feature_dim(cfg.suite), RandomProjectionEmbedding(data.num_actions, emb, seed=cfg.seed), hidden,
-                             encoder=make_encoder(cfg.suite, in_channels(data)))  # fmt: skip
-        return DiscriminatorCallback(
-            data.expert, data.union, **common, discriminator=disc, schedule="joint", estimator="paper",
-            clip_max=cfg.clip_max, clip_min=clip_min, optimizer_kwargs={"lr": cfg.lr},
-        )  # fmt: skip
-    if cfg.method == "iswbc_xfit":  # the callback's default estimator, fitted before training
-        return DiscriminatorCallback(
-            data.expert, data.union, input_key="obs", target_key="action", target_embedding="onehot",
-            num_classes=data.num_actions, estimator=cfg.estimator, clip_max=cfg.clip_max, seed=cfg.seed,
-        )  # fmt: skip
-    if cfg.method == "demodice":
+        disc = Discriminator(feature_dim(cfg.suite), projection, hidden, encoder=make_encoder(cfg.suite, in_channels(data)))
+        paper["estimator"], method = PaperDiscriminator(network=disc, optimizer_kwargs={"lr": cfg.lr}), "iswbc_paper"
+    demodice = dwbc = None
+    if method == "demodice":
         # Cost network and ν on the policy's features (shared backbone), as the paper extends
         # DemoDICE to the CNN; s0 = the first stack of every episode in the union.
         s0 = data.union.all.__getitems__(data.union.all.initial_indices())["obs"]
-        return DemoDICECallback(
-            data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=emb, hidden_sizes=hidden, shared_backbone=True, init_key=None, initial_states=s0,
-            optimizer_kwargs={"lr": cfg.lr}, **cfg.extra,
-        )  # fmt: skip
-    if cfg.method == "dwbc":
-        return DWBCCallback(
-            data.expert, data.union, **common, target_embedding="random_projection", num_classes=data.num_actions,
-            embedding_dim=emb, shared_backbone=True, **cfg.extra,
-        )  # fmt: skip
-    return None
+        rule = DemoDICE(hidden_sizes=hidden, init_key=None, initial_states=s0, optimizer_kwargs={"lr": cfg.lr}, **cfg.extra)
+        demodice = {"rule": rule, **features}
+    elif method == "dwbc":
+        dwbc = {"rule": DWBC(**cfg.extra), **features}
+    return make_weighting(
+        method, data.expert, data.union, input_key="obs", target_key="action", seed=cfg.seed,
+        iswbc={"estimator": cfg.estimator, "target_embedding": OneHotEmbedding(data.num_actions),
+               "postprocess": {"clip_max": cfg.clip_max}},
+        iswbc_paper=paper, demodice=demodice, dwbc=dwbc,
+    )  # fmt: skip
 
 
 def in_channels(data: ReplayData) -> int:

@@ -188,14 +188,17 @@ def test_every_method_builds_its_callback(replay_dir):
     with pytest.raises(ValueError, match="`method` should be one of"):
         run(Config(data_dir=str(replay_dir), method="gail"))
     data = load_setting(str(replay_dir), first=20, num_actions=9, with_next=True)
-    expected = {"bc": None, "nbcu": None, "iswbc": DiscriminatorCallback, "iswbc_cnn": DiscriminatorCallback,
+    expected = {"bc": None, "nbcu": None, "oracle": None, "iswbc": DiscriminatorCallback,
+                "iswbc_paper": DiscriminatorCallback, "iswbc_paper_cnn": DiscriminatorCallback,
                 "dwbc": DWBCCallback, "demodice": DemoDICECallback}  # fmt: skip
     for method, cls in expected.items():
         cb = weighting_callback(Config(method=method), data)
         assert (cb is None) if cls is None else type(cb) is cls, method
+    names = {m: weighting_callback(Config(method=m), data).estimator.name for m in ("iswbc", "iswbc_paper", "iswbc_paper_cnn")}
+    assert names == {"iswbc": "factorised", "iswbc_paper": "paper", "iswbc_paper_cnn": "paper"}
+    assert weighting_callback(Config(method="iswbc_paper"), data).schedule == "joint"
     cb = weighting_callback(Config(method="demodice"), data)
-    source, idx = cb._initial_states
-    assert len(idx) == 5 * 2  # each 20-step slice holds its own start and the episode after step 9
+    assert len(cb.rule.initial_states) == 5 * 2  # each 20-step slice holds its own start and the episode after step 9
 
 
 def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path, capsys):
@@ -206,7 +209,7 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path, capsys):
         _write(game, c, 30, terminal_at=(12,))
     (game / "scores.json").write_text(json.dumps({"random": {"mean": 100.0}, "ckpt49": {"mean": 1100.0}}))
     out = tmp_path / "out"
-    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc,dwbc,demodice", "--seeds", "0",
+    args = ["--games", "MsPacman", "--settings", "noisy_expert", "--methods", "bc,iswbc_paper,dwbc,demodice", "--seeds", "0",
             "--steps", "2", "--batch-size", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
             "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
     proc = subprocess.run([sys.executable, "-m", "recipes.atari.benchmark", *args], cwd=ROOT, capture_output=True,
@@ -216,15 +219,15 @@ def test_benchmark_tiny_run_writes_results_and_resumes(tmp_path, capsys):
 
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["method"] for r in rows] == ["bc", "iswbc", "dwbc", "demodice"]
+    assert [r["method"] for r in rows] == ["bc", "iswbc_paper", "dwbc", "demodice"]
     assert {r["setting"] for r in rows} == {"noisy_expert"}
     assert float(rows[1]["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in rows[1]
     table = (out / "results.md").read_text()
-    assert "| noisy_expert | iswbc |" in table and "| | Expert | 1100 |" in table
+    assert "| noisy_expert | iswbc_paper |" in table and "| | Expert | 1100 |" in table
     assert (out / "MsPacman_noisy_expert.png").exists()
     assert "runs: 4/4" in proc.stderr and "GPU available" not in proc.stdout + proc.stderr
     assert_logged(out / "logs", "csv", "atari", ["MsPacman_noisy_expert_bc_s0"], ["eval/score"])
-    assert_logged(out / "logs", "csv", "atari", ["MsPacman_noisy_expert_iswbc_s0"], ["eval/score", "weights/ess"])
+    assert_logged(out / "logs", "csv", "atari", ["MsPacman_noisy_expert_iswbc_paper_s0"], ["eval/score", "weights/ess"])
     # A second call finds every run done and trains nothing.
     from recipes.atari import benchmark
 
@@ -246,12 +249,12 @@ def test_train_command_logs_every_run(replay_dir, tmp_path, monkeypatch, logger)
 
     monkeypatch.setenv("WANDB_MODE", "offline")
     out = tmp_path / "out"
-    row = main(["--data-dir", str(replay_dir), "--setting", "noisy_expert", "--method", "iswbc", "--steps", "2",
+    row = main(["--data-dir", str(replay_dir), "--setting", "noisy_expert", "--method", "iswbc_paper", "--steps", "2",
                 "--batch-size", "10", "--first", "20", "--eval-episodes", "1", "--eval-max-steps", "20",
                 "--logger", logger, "--out", str(out)])  # fmt: skip
-    assert row["steps"] == 2 and (out / "MsPacman_noisy_expert_iswbc_s0.json").exists()
+    assert row["steps"] == 2 and (out / "MsPacman_noisy_expert_iswbc_paper_s0.json").exists()
     assert "first: 20" in (out / "config.yaml").read_text()
-    assert_logged(out / "logs", logger, "atari", ["MsPacman_noisy_expert_iswbc_s0"], ["eval/score", "weights/ess"])
+    assert_logged(out / "logs", logger, "atari", ["MsPacman_noisy_expert_iswbc_paper_s0"], ["eval/score", "weights/ess"])
 
 
 def test_generate_writes_replay_checkpoints_and_resumes(tmp_path):

@@ -127,7 +127,7 @@ def test_benchmark_on_a_tiny_dqn_run_trains_and_scores_every_method(tmp_path, ca
     out = tmp_path / "out"
     args = ["--suite", "minatar", "--games", "breakout", "--data-dir", str(data), "--out", str(out), "--seeds", "0",
             "--steps", "2", "--batch-size", "9", "--eval-episodes", "1", "--eval-max-steps", "30",
-            "--methods", "bc,nbcu,iswbc,iswbc_xfit,demodice,dwbc,oracle",
+            "--methods", "bc,nbcu,iswbc_paper,iswbc,demodice,dwbc,oracle",
             "--estimator", "factorised@steps=5@refine_steps=5@rounds=1@folds=2@hidden_sizes=8"]  # fmt: skip
     benchmark.main(args)
     with open(out / "results.csv") as f:
@@ -135,14 +135,14 @@ def test_benchmark_on_a_tiny_dqn_run_trains_and_scores_every_method(tmp_path, ca
     # Expert = the last checkpoint, supplementary = the earlier ones, noisy = the one before the expert;
     # the oracle (noisy expert only) drops the noisy checkpoint.
     got = [(r["setting"], r["method"]) for r in rows]
-    assert got == [("full_replay", m) for m in ("bc", "nbcu", "iswbc", "iswbc_xfit", "demodice", "dwbc")] + [
-        ("noisy_expert", m) for m in ("bc", "nbcu", "iswbc", "iswbc_xfit", "demodice", "dwbc", "oracle")
+    assert got == [("full_replay", m) for m in ("bc", "nbcu", "iswbc_paper", "iswbc", "demodice", "dwbc")] + [
+        ("noisy_expert", m) for m in ("bc", "nbcu", "iswbc_paper", "iswbc", "demodice", "dwbc", "oracle")
     ]
     for r in rows:
         assert (r["suite"], r["expert_ckpt"], r["supplementary_ckpts"], r["noisy_ckpt"]) == ("minatar", "2", "0 1", "1")
         assert r["episodes"] == "1" and float(r["score"]) >= 0
         assert r["union_size"] == ("160" if r["method"] == "oracle" else "240")
-    for method in ("iswbc", "iswbc_xfit"):
+    for method in ("iswbc_paper", "iswbc"):
         iswbc_noisy = next(r for r in rows if (r["setting"], r["method"]) == ("noisy_expert", method))
         assert float(iswbc_noisy["weights/ess"]) > 0 and "weights/auc_clean_vs_corrupted" in iswbc_noisy
     table = (out / "results.md").read_text()
