@@ -31,7 +31,7 @@ from recipes.common.results import write_csv, write_markdown
 from recipes.vision.data import DOMAINNET_DOMAINS, PAPER_CLASSES, digits_domains, domainnet, is_domainnet, split_by_group
 from recipes.vision.features import BackboneSpec, extract_features
 from recipes.vision.report import accuracy_table, mean_weight_table, method_names, paper_table, plot_weight_histograms
-from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
+from recipes.vision.train import METHODS, TrainConfig, run_method
 
 STANDIN_BANNER = ("*** STAND-IN: no DomainNet under --data-root, running on scikit-learn digits drawn in six styles "
                   "with a randomly initialised ResNet-18. These numbers are NOT DomainNet and NOT Table 4. ***")
@@ -45,7 +45,7 @@ class Config:
         data_root: DomainNet's root, or ``None`` for the stand-in.
         out: output folder.
         seeds: one run per seed (classifier, discriminator, data order); the split is fixed.
-        methods: subset of ``bc, nbcu, dwbc, iswbc, iswbc_xfit``.
+        methods: subset of ``bc, nbcu, dwbc, iswbc_paper, iswbc``.
         domains: trusted domains (columns); default: all six.
         split_seed: seed of the 80/20 split (fixed across seeds, as in the paper).
         backbone: the frozen feature extractor.
@@ -59,7 +59,7 @@ class Config:
     data_root: Path | None
     out: Path
     seeds: tuple[int, ...] = (0, 1, 2)
-    methods: tuple[str, ...] = ("bc", "nbcu", "dwbc", "iswbc")
+    methods: tuple[str, ...] = ("bc", "nbcu", "dwbc", "iswbc_paper", "iswbc")
     domains: tuple[str, ...] | None = None
     split_seed: int = 0
     backbone: BackboneSpec = BackboneSpec()
@@ -115,7 +115,6 @@ def main(cfg: Config, opts: GridOptions | None = None) -> str:
     """Run every missing (trusted domain, method, seed) and write the outputs; returns the Markdown."""
     opts = opts or GridOptions(out=str(cfg.out), logger="none")
     cfg.out.mkdir(parents=True, exist_ok=True)
-    cfg = replace(cfg, methods=drop_unavailable(cfg.methods))
     name, images, is_test, domains = load(cfg)
     targets = list(cfg.domains or domains)
     unknown = [d for d in targets if d not in domains]
@@ -149,8 +148,8 @@ def main(cfg: Config, opts: GridOptions | None = None) -> str:
 
 
 def _suffix(method: str) -> str:
-    """ISW-BC's files keep their first names; the other weighting methods' carry ``_<method>``."""
-    return "" if method == "iswbc" else f"_{method}"
+    """Each weighting method's files carry ``_<method>``."""
+    return f"_{method}"
 
 
 def weights_file(out: Path, trusted: str, seed: int, method: str) -> Path:

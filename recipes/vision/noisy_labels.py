@@ -38,7 +38,7 @@ from recipes.vision.benchmark import STANDIN_BACKBONE, STANDIN_TRAIN
 from recipes.vision.data import ImageSet, digits_domains, hf_image_dataset, image_folder
 from recipes.vision.features import BackboneSpec, extract_features
 from recipes.vision.report import method_names, plot_weight_histograms
-from recipes.vision.train import METHODS, TrainConfig, drop_unavailable, run_method
+from recipes.vision.train import METHODS, TrainConfig, run_method
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class Config:
     noise_rate: float = 0.0
     test_fraction: float = 0.2
     seeds: tuple[int, ...] = (0, 1, 2)
-    methods: tuple[str, ...] = ("bc", "nbcu", "iswbc")
+    methods: tuple[str, ...] = ("bc", "nbcu", "iswbc_paper", "iswbc")
     data_seed: int = 0
     backbone: BackboneSpec = BackboneSpec()
     train: TrainConfig = TrainConfig(disc_input="classifier")
@@ -140,7 +140,6 @@ def main(cfg: Config, opts: GridOptions | None = None) -> str:
     """Run every missing (method, seed), then write the table, plots and ``weights.csv``."""
     opts = opts or GridOptions(out=str(cfg.out), logger="none")
     cfg.out.mkdir(parents=True, exist_ok=True)
-    cfg = replace(cfg, methods=drop_unavailable(cfg.methods))
     name, images = load_images(cfg)
     is_test, is_trusted, labels, is_noisy = make_split(cfg, images)
     feats = extract_features(images, cfg.backbone, cfg.cache_dir or cfg.out / "feature_cache", progress=True)

@@ -14,23 +14,26 @@ PAPER_TABLE4 = {
     "bc": (89.31, 55.80, 90.14, 85.61, 96.19, 87.58, 84.10),
     "nbcu": (89.16, 56.32, 88.29, 84.78, 95.31, 87.57, 83.57),
     "dwbc": (90.00, 57.44, 90.89, 85.09, 96.35, 88.86, 84.77),
-    "iswbc": (90.86, 57.52, 91.78, 84.97, 96.56, 89.63, 85.22),
+    "iswbc_paper": (90.86, 57.52, 91.78, 84.97, 96.56, 89.63, 85.22),
 }
 """The paper's Table 4: test accuracy (%) per trusted domain (clipart, infograph, painting,
 quickdraw, real, sketch) and the average; its ± values are all <= 0.09."""
 
-METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc": "ISW-BC", "iswbc_xfit": "ISW-BC, default estimator"}
+METHOD_NAMES = {"bc": "BC", "nbcu": "NBCU", "dwbc": "DWBC", "iswbc_paper": "ISW-BC, paper's discriminator",
+                "iswbc": "ISW-BC, default estimator"}
+#: The paper's own row names (its ISW-BC is the paper's discriminator).
+PAPER_NAMES = {**METHOD_NAMES, "iswbc_paper": "ISW-BC"}
 
 
 def method_names(estimator: str = "auto") -> dict[str, str]:
-    """Row names of the methods; ``iswbc_xfit``'s says which estimator when it is not the default."""
-    return {**METHOD_NAMES, **({"iswbc_xfit": f"ISW-BC, estimator `{estimator}`"} if estimator != "auto" else {})}
+    """Row names of the methods; ``iswbc``'s says which estimator when it is not the default."""
+    return {**METHOD_NAMES, **({"iswbc": f"ISW-BC, estimator `{estimator}`"} if estimator != "auto" else {})}
 
 
 def accuracy_table(rows: list[dict], columns: Sequence[str], methods: Sequence[str], column_key: str = "trusted",
                    estimator: str = "auto") -> str:  # fmt: skip
     """Methods × columns of test accuracy (%), mean ± std over seeds, and the average of the means;
-    ``iswbc_xfit``'s row is named after ``estimator`` when it is not the default."""
+    ``iswbc``'s row is named after ``estimator`` when it is not the default."""
     names = method_names(estimator)
 
     def avg(key: tuple, cells: dict) -> str:
@@ -46,7 +49,7 @@ def accuracy_table(rows: list[dict], columns: Sequence[str], methods: Sequence[s
 def paper_table() -> str:
     cols = ["Clipart", "Infograph", "Painting", "Quickdraw", "Real", "Sketch", "Avg"]
     return markdown(["method (paper)", *cols],
-                    [[METHOD_NAMES[m], *[f"{v:.2f}" for v in vals]] for m, vals in PAPER_TABLE4.items()])
+                    [[PAPER_NAMES[m], *[f"{v:.2f}" for v in vals]] for m, vals in PAPER_TABLE4.items()])
 
 
 def mean_weight_table(weights: dict[str, list[tuple[np.ndarray, np.ndarray]]], sources: Sequence[str]) -> str:

@@ -4,8 +4,9 @@ Classification is imitation with horizon 1: the input is a feature vector, the "
 label, the trusted (expert) data a domain or a clean subset, the supplementary data the rest.
 The classifier reduces its per-sample cross-entropy with :func:`lightning_iswbc.weighted_mean`,
 so it is BC on trusted data, NBCU on the union, ISW-BC with the
-:class:`~lightning_iswbc.DiscriminatorCallback` (paper protocol: ``schedule="pretrain"``,
-fitted first, frozen, every union weight computed once), and DWBC with ``DWBCCallback``.
+:class:`~lightning_iswbc.DiscriminatorCallback` (``iswbc``: the library's default estimator;
+``iswbc_paper``: the paper's protocol, ``schedule="pretrain"``, fitted first, frozen, every union
+weight computed once), and DWBC with ``DWBCCallback``; the names of :mod:`recipes.common.methods`.
 """
 
 from __future__ import annotations
@@ -19,37 +20,23 @@ import lightning.pytorch as pl
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 
 from lightning_iswbc import (
-    DiscriminatorCallback,
+    DWBC,
+    OneHotEmbedding,
+    PaperDiscriminator,
     RandomProjectionEmbedding,
-    TensorDictDataset,
+    WeightingCallback,
     batch_collate,
-    make_union,
+    make_estimator,
     weighted_mean,
 )
-from lightning_iswbc.estimators import make_estimator
 from recipes.common.loggers import finish, make_logger
+from recipes.common.methods import check_method, make_weighting, training_set
 
-METHODS = ("bc", "nbcu", "dwbc", "iswbc", "iswbc_xfit")
+METHODS = ("bc", "nbcu", "dwbc", "iswbc_paper", "iswbc")
 """Methods of the tables, in the paper's row order (DemoDICE has no classification form)."""
-
-
-def has_dwbc() -> bool:
-    """Whether the installed core package has ``DWBCCallback`` yet."""
-    import lightning_iswbc.callbacks as callbacks
-
-    return hasattr(callbacks, "DWBCCallback")
-
-
-def drop_unavailable(methods: tuple[str, ...]) -> tuple[str, ...]:
-    """``methods`` without ``dwbc`` when the core package lacks ``DWBCCallback``, saying so."""
-    if "dwbc" in methods and not has_dwbc():
-        print("*** dwbc skipped: lightning_iswbc.callbacks.DWBCCallback is not in this version of the package ***",
-              flush=True)
-        return tuple(m for m in methods if m != "dwbc")
-    return methods
 
 
 @dataclass(frozen=True)
@@ -63,14 +50,15 @@ class TrainConfig:
         momentum: SGD momentum.
         weight_decay: SGD weight decay (paper: 5e-4).
         hidden_sizes: classifier hidden layers (paper: two of 512).
-        disc_epochs: discriminator pre-training epochs over the union (paper: 100), then frozen.
-        disc_hidden_sizes: discriminator hidden layers (paper: 1024, 1024).
+        disc_epochs: ``iswbc_paper``: discriminator pre-training epochs over the union (paper: 100),
+            then frozen.
+        disc_hidden_sizes: ``iswbc_paper``: discriminator hidden layers (paper: 1024, 1024).
         embedding_dim: width of the frozen random projection of the label (paper: 512).
         clip_max: cap on the ISW-BC weights (the published code: 10).
         clip_min: weights ``<= clip_min`` become 0. The published code's clip line zeroed
             every weight below 0.9 by an operator-precedence slip; that is *not* the
             default here, set ``clip_min=0.9`` to study it.
-        gradient_penalty: ISW-BC discriminator's gradient penalty, ``"interpolates"``,
+        gradient_penalty: ``iswbc_paper``'s discriminator's gradient penalty, ``"interpolates"``,
             ``"points"`` or ``None`` (the paper's DomainNet protocol has none).
         gp_coef: its coefficient.
         standardize: z-score the features with the union's mean and std before both
@@ -79,7 +67,7 @@ class TrainConfig:
         dwbc_eta: DWBC's eta, the positive-unlabelled class prior (0.5).
         dwbc_update_every: DWBC discriminator update period in steps. Xu et al. update every
             100 steps over 5e5; a classifier here takes ~1e3 steps in all, so every step.
-        disc_input: what the ISW-BC discriminator reads: ``"features"`` (the frozen
+        disc_input: what the ``iswbc_paper`` discriminator reads: ``"features"`` (the frozen
             backbone features, the paper's protocol: fitted once, then frozen) or
             ``"classifier"`` (the classifier's own last hidden layer, gradient stopped, re-fitted
             every ``refresh_every`` epochs: the digits job's setting, for label noise, where
@@ -88,7 +76,7 @@ class TrainConfig:
         match_steps: train BC for as many SGD steps as NBCU / ISW-BC take (its epochs scaled
             by union batches / trusted batches). The paper counts epochs, so BC on a small
             trusted set takes several times fewer steps; this isolates that effect.
-        estimator: ``iswbc_xfit`` only: the ratio estimator, as ``make_estimator`` reads it
+        estimator: ``iswbc`` only: the ratio estimator, as ``make_estimator`` reads it
             (``"auto"``: the callback's default, for labels the factorised ratio with the
             label-noise channel; ``"crossfit"`` or ``"factorised@marginal_power=1"`` also weigh
             the inputs' distribution, for a trusted set whose images differ in style).
@@ -122,8 +110,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.estimator == "paper":
-            raise ValueError("`estimator='paper'` is the paper's discriminator: run `--methods iswbc` for it; "
-                             "`estimator` picks the cross-fitted estimator of `iswbc_xfit`")  # fmt: skip
+            raise ValueError("`estimator='paper'` is the paper's discriminator: run `--methods iswbc_paper` for it; "
+                             "`estimator` picks the cross-fitted estimator of `iswbc`")  # fmt: skip
         if self.estimator != "auto":
             make_estimator(self.estimator)  # a wrong name or option stops here, before any features are made
 
@@ -189,36 +177,28 @@ def _sgd_kwargs(cfg: TrainConfig) -> dict[str, float]:
     return {"lr": cfg.lr, "momentum": cfg.momentum, "weight_decay": cfg.weight_decay}
 
 
-def _weighting_callback(method: str, expert: dict[str, Tensor], union, num_classes: int, cfg: TrainConfig,
-                        seed: int):  # noqa: ANN001, ANN202
-    steps = cfg.disc_epochs * math.ceil(len(union) / cfg.batch_size)
-    if method == "iswbc_xfit":  # the callback's default estimator (cross-fitted factorised heads) on the features
-        return DiscriminatorCallback(expert, union, input_key="features", target_key="label", target_embedding="onehot",
-                                     num_classes=num_classes, clip_max=cfg.clip_max, seed=seed,
-                                     estimator=cfg.estimator)  # fmt: skip
-    if method == "iswbc":
-        if cfg.disc_input not in ("features", "classifier"):
-            raise ValueError(f"`disc_input` should be 'features' or 'classifier', got {cfg.disc_input!r}")
-        shared = cfg.disc_input == "classifier"
-        return DiscriminatorCallback(
-            expert, union, input_key="features", target_key="label", target_embedding="random_projection",
-            num_classes=num_classes, embedding_dim=cfg.embedding_dim, hidden_sizes=cfg.disc_hidden_sizes,
-            schedule="refresh" if shared else "pretrain", shared_backbone=shared, estimator="paper",
-            refresh_every_n_epochs=cfg.refresh_every, pretrain_steps=steps, batch_size=cfg.batch_size, clip_max=cfg.clip_max,
-            clip_min=cfg.clip_min, gradient_penalty=cfg.gradient_penalty, gp_coef=cfg.gp_coef,
-            optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg), seed=seed)
-    if not has_dwbc():
-        raise NotImplementedError(
-            "method 'dwbc' needs lightning_iswbc.callbacks.DWBCCallback, which this version of the "
-            "package does not have; run with --methods bc,nbcu,iswbc")
-    from lightning_iswbc.callbacks import DWBCCallback
-
-    # The label embedding is passed as a module: given the string, DWBCCallback sizes the
-    # random projection by the label's numel (1 for a class index), not by `embedding_dim`.
-    emb = RandomProjectionEmbedding(num_classes, dim=cfg.embedding_dim, seed=seed)
-    return DWBCCallback(expert, union, input_key="features", target_key="label", target_embedding=emb,
-                        num_classes=num_classes, alpha=cfg.dwbc_alpha, eta=cfg.dwbc_eta,
-                        update_every=cfg.dwbc_update_every, seed=seed)
+def _weighting_callback(method: str, expert: dict[str, Tensor], union: Dataset, num_classes: int, cfg: TrainConfig,
+                        seed: int) -> WeightingCallback | None:  # fmt: skip
+    if method == "iswbc_paper" and cfg.disc_input not in ("features", "classifier"):
+        raise ValueError(f"`disc_input` should be 'features' or 'classifier', got {cfg.disc_input!r}")
+    shared = cfg.disc_input == "classifier"
+    paper = PaperDiscriminator(steps=cfg.disc_epochs * math.ceil(len(union) / cfg.batch_size),  # type: ignore[arg-type]
+                               batch_size=cfg.batch_size, hidden_sizes=cfg.disc_hidden_sizes,
+                               gradient_penalty=cfg.gradient_penalty, gp_coef=cfg.gp_coef,  # type: ignore[arg-type]
+                               optimizer_class=torch.optim.SGD, optimizer_kwargs=_sgd_kwargs(cfg))  # fmt: skip
+    # The label as a frozen random projection of its one-hot code (the paper's 512-d), for the
+    # paper's discriminator and DWBC's.
+    projection = RandomProjectionEmbedding(num_classes, dim=cfg.embedding_dim, seed=seed)
+    return make_weighting(
+        method, expert, union, input_key="features", target_key="label", seed=seed,
+        iswbc={"estimator": cfg.estimator, "target_embedding": OneHotEmbedding(num_classes),
+               "postprocess": {"clip_max": cfg.clip_max}},
+        iswbc_paper={"estimator": paper, "target_embedding": projection, "schedule": "refresh" if shared else "pretrain",
+                     "shared_backbone": shared, "postprocess": {"clip_max": cfg.clip_max, "clip_min": cfg.clip_min},
+                     **({"refresh_every_n_epochs": cfg.refresh_every} if shared else {})},
+        dwbc={"rule": DWBC(alpha=cfg.dwbc_alpha, eta=cfg.dwbc_eta, update_every=cfg.dwbc_update_every),
+              "target_embedding": projection},
+    )  # fmt: skip
 
 
 def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, Tensor],
@@ -228,9 +208,9 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
     """Train one classifier and return its test accuracy (and the weights, if any).
 
     Args:
-        method: ``"bc"`` (trusted only), ``"nbcu"`` (union, weight 1), ``"iswbc"`` (the paper's
-            discriminator), ``"iswbc_xfit"`` (the callback's default, cross-fitted factorised
-            estimator on the features), ``"dwbc"``.
+        method: ``"bc"`` (trusted only), ``"nbcu"`` (union, weight 1), ``"iswbc_paper"`` (the paper's
+            discriminator), ``"iswbc"`` (the callback's default, cross-fitted factorised estimator
+            on the features, or ``cfg.estimator``), ``"dwbc"``.
         expert, supplementary, test: dicts with ``features [n, d]`` and ``label [n]``.
         num_classes: number of labels.
         cfg: settings.
@@ -239,8 +219,7 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
         logger: ``csv``, ``tensorboard``, ``wandb`` or ``none``: the callback's metrics, ``train/loss``,
             ``test/accuracy`` and the weight histogram, under ``log_dir/log_name/log_version``.
     """
-    if method not in METHODS:
-        raise ValueError(f"`method` should be one of {list(METHODS)}, got {method!r}")
+    check_method(method, METHODS)
     start = time.perf_counter()
     if cfg.standardize:  # union statistics: the test split is never looked at
         allx = torch.cat([expert["features"], supplementary["features"]])
@@ -252,9 +231,9 @@ def run_method(method: str, expert: dict[str, Tensor], supplementary: dict[str, 
         scale = math.ceil(n_union / cfg.batch_size) / math.ceil(len(expert["label"]) / cfg.batch_size)
         cfg = replace(cfg, epochs=max(1, round(cfg.epochs * scale)))
     pl.seed_everything(seed, verbose=False)
-    data = TensorDictDataset(expert) if method == "bc" else make_union(expert, supplementary,
-                                                                         is_corrupted=is_corrupted)
-    callbacks = [] if method in ("bc", "nbcu") else [_weighting_callback(method, expert, data, num_classes, cfg, seed)]
+    data = training_set(method, expert, supplementary, is_corrupted=is_corrupted)
+    cb = _weighting_callback(method, expert, data, num_classes, cfg, seed)
+    callbacks = [cb] if cb is not None else []
     loader = DataLoader(data, batch_size=cfg.batch_size, shuffle=True, collate_fn=batch_collate,
                         generator=torch.Generator().manual_seed(seed))
     model = FeatureClassifier(expert["features"].shape[1], num_classes, cfg)

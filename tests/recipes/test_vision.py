@@ -33,7 +33,9 @@ from recipes.vision.data import (  # noqa: E402
     split_by_group,
 )
 from recipes.vision.features import BackboneSpec, cache_key, extract_features  # noqa: E402
-from recipes.vision.train import TrainConfig, has_dwbc, run_method  # noqa: E402
+from recipes.vision.train import TrainConfig, run_method  # noqa: E402
+
+TINY_ESTIMATOR = "factorised@steps=30@refine_steps=30@rounds=1@folds=2@hidden_sizes=16"
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = BackboneSpec(name="resnet18", pretrained=False, image_size=16)
@@ -186,43 +188,47 @@ def _blobs(n: int, shift: float, seed: int, flip: float = 0.0) -> dict[str, torc
     return {"features": x, "label": y}
 
 
-@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "dwbc"])
+@pytest.mark.parametrize("method", ["bc", "nbcu", "iswbc", "iswbc_paper", "dwbc"])
 def test_run_method_learns_and_weights_the_union(method: str) -> None:
-    if method == "dwbc" and not has_dwbc():
-        pytest.skip("lightning_iswbc.callbacks has no DWBCCallback yet")
     cfg = TrainConfig(epochs=15, disc_epochs=15, batch_size=32, hidden_sizes=(32,), disc_hidden_sizes=(64,),
-                      embedding_dim=8, accelerator="cpu", dwbc_update_every=1)
+                      embedding_dim=8, accelerator="cpu", dwbc_update_every=1, estimator=TINY_ESTIMATOR)
     expert, supp, test = _blobs(60, 0.0, 0), _blobs(200, 3.0, 1, flip=0.5), _blobs(200, 0.0, 2)
     r = run_method(method, expert, supp, test, 3, cfg, seed=0)
     assert r.accuracy > 0.6
-    if method == "iswbc":
+    if method.startswith("iswbc"):
         assert r.weights is not None and r.weights.shape == (260,)
+    if method == "iswbc_paper":
         assert r.weights[:60].mean() > r.weights[60:].mean()  # the shifted, noisy source is distrusted
         assert r.metrics["weights/auc_expert_vs_supplementary"] > 0.7
-    else:
+    elif not method.startswith("iswbc"):
         assert r.weights is None
     again = run_method(method, expert, supp, test, 3, cfg, seed=0)
     assert again.accuracy == r.accuracy  # deterministic in the seed
-    with pytest.raises(ValueError, match="`method` should be one of"):
+    with pytest.raises(ValueError, match="unknown method 'demodice'"):
         run_method("demodice", expert, supp, test, 3, cfg, seed=0)
 
 
-def test_iswbc_xfit_takes_the_named_estimator_and_its_row_says_so() -> None:
+def test_iswbc_takes_the_named_estimator_and_its_row_says_so() -> None:
     from recipes.vision.report import accuracy_table
     from recipes.vision.train import _weighting_callback
 
     expert, supp = _blobs(40, 0.0, 0), _blobs(80, 3.0, 1)
     union = make_union(expert, supp)
-    default = _weighting_callback("iswbc_xfit", expert, union, 3, TrainConfig(), seed=0)
-    assert default.estimator.name == "factorised"  # the callback's default for labels
-    named = _weighting_callback("iswbc_xfit", expert, union, 3, TrainConfig(estimator="crossfit"), seed=0)
+    from lightning_iswbc.estimators import DISCRETE_DEFAULT, FitContext
+
+    default = _weighting_callback("iswbc", expert, union, 3, TrainConfig(), seed=0)
+    ctx = FitContext(union, expert=expert, input_key="features", target_key="label", target_embedding="onehot")
+    assert default.estimator.choose(ctx) == DISCRETE_DEFAULT == "factorised"  # the callback's default for labels
+    named = _weighting_callback("iswbc", expert, union, 3, TrainConfig(estimator="crossfit"), seed=0)
     assert named.estimator.name == "crossfit"
-    rows = [{"method": "iswbc_xfit", "trusted": "a", "accuracy": 0.5}]
-    assert "ISW-BC, estimator `crossfit`" in accuracy_table(rows, ["a"], ["iswbc_xfit"], estimator="crossfit")
-    assert "ISW-BC, default estimator" in accuracy_table(rows, ["a"], ["iswbc_xfit"])
-    with pytest.raises(ValueError, match="run `--methods iswbc` for it"):
+    paper = _weighting_callback("iswbc_paper", expert, union, 3, TrainConfig(batch_size=10, disc_epochs=2), seed=0)
+    assert (paper.estimator.name, paper.schedule, paper.estimator.steps) == ("paper", "pretrain", 2 * 12)
+    rows = [{"method": "iswbc", "trusted": "a", "accuracy": 0.5}]
+    assert "ISW-BC, estimator `crossfit`" in accuracy_table(rows, ["a"], ["iswbc"], estimator="crossfit")
+    assert "ISW-BC, default estimator" in accuracy_table(rows, ["a"], ["iswbc"])
+    with pytest.raises(ValueError, match="run `--methods iswbc_paper` for it"):
         TrainConfig(estimator="paper")
-    with pytest.raises(ValueError, match="`estimator` should be one of"):
+    with pytest.raises(ValueError, match="unknown estimator 'bogus'"):
         TrainConfig(estimator="bogus")
 
 
@@ -235,13 +241,13 @@ def test_classifier_input_discriminator_finds_flipped_labels() -> None:
     supp["label"] = torch.where(bad, (supp["label"] + 1) % 3, supp["label"])
     cfg = TrainConfig(epochs=20, disc_epochs=10, batch_size=32, hidden_sizes=(32,), disc_hidden_sizes=(64,),
                       embedding_dim=8, accelerator="cpu", disc_input="classifier", refresh_every=5)
-    r = run_method("iswbc", expert, supp, test, 3, cfg, seed=0)
+    r = run_method("iswbc_paper", expert, supp, test, 3, cfg, seed=0)
     assert r.weights is not None
     auc = float(binary_auroc(r.weights[60:], (~bad).long()))
     assert auc > 0.8, auc  # the weights rank correctly labelled images above flipped ones
     assert r.accuracy > 0.8
     with pytest.raises(ValueError, match="`disc_input` should be"):
-        run_method("iswbc", expert, supp, test, 3, TrainConfig(disc_input="pixels", accelerator="cpu"), seed=0)
+        run_method("iswbc_paper", expert, supp, test, 3, TrainConfig(disc_input="pixels", accelerator="cpu"), seed=0)
 
 
 # ----------------------------------------------------------------------------- commands
@@ -256,23 +262,23 @@ def _run(args: list[str]) -> subprocess.CompletedProcess:
 def test_benchmark_quick_on_the_standin_and_resume(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "bench"
     proc = _run(["recipes.vision.benchmark", "--quick", "--out", str(out), "--seeds", "0",
-                 "--methods", "bc,nbcu,iswbc", "--data-root", ""])
+                 "--methods", "bc,nbcu,iswbc_paper", "--data-root", ""])
     assert "STAND-IN" in proc.stdout
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {(r["trusted"], r["method"]) for r in rows} == {(d, m) for d in ("plain", "inverted")
-                                                            for m in ("bc", "nbcu", "iswbc")}
+                                                            for m in ("bc", "nbcu", "iswbc_paper")}
     assert all(0.0 <= float(r["accuracy"]) <= 1.0 for r in rows)
     md = (out / "results.md").read_text()
     assert "NOT DomainNet" in md and "ISW-BC" in md and "90.86" in md  # ours beside the paper's Table 4
-    assert "Mean weight per source domain, ISW-BC (rows" in md
-    assert (out / "weight_histograms.png").stat().st_size > 1000
+    assert "Mean weight per source domain, ISW-BC, paper's discriminator (rows" in md
+    assert (out / "weight_histograms_iswbc_paper.png").stat().st_size > 1000
     assert len(list((out / "feature_cache").glob("*.pt"))) == 1
     from recipes.vision.benchmark import main, parse_args
 
-    main(*parse_args(["--quick", "--out", str(out), "--seeds", "0", "--methods", "bc,nbcu,iswbc"]))
+    main(*parse_args(["--quick", "--out", str(out), "--seeds", "0", "--methods", "bc,nbcu,iswbc_paper"]))
     assert "0 runs to do, 6 done already" in capsys.readouterr().out  # every run was skipped
     assert_logged(out / "logs", "csv", "vision", ["plain_bc_s0"], ["test/accuracy"])
-    assert_logged(out / "logs", "csv", "vision", ["inverted_iswbc_s0"], ["test/accuracy", "weights/ess"])
+    assert_logged(out / "logs", "csv", "vision", ["inverted_iswbc_paper_s0"], ["test/accuracy", "weights/ess"])
     assert len(list(csv.DictReader((out / "results.csv").open()))) == len(rows)
 
 
@@ -282,14 +288,15 @@ def test_benchmark_report_has_a_weight_table_per_weighting_method(tmp_path: Path
     cfg = Config(data_root=None, out=tmp_path, seeds=(0,), train=TrainConfig(estimator="crossfit"))
     (tmp_path / "weights").mkdir()
     sources = np.array(["trusted"] * 4 + ["inverted"] * 4)
-    for suffix, w in (("", [6.0] * 4 + [0.01] * 4), ("_iswbc_xfit", [1.5] * 4 + [0.5] * 4)):
+    for suffix, w in (("_iswbc_paper", [6.0] * 4 + [0.01] * 4), ("_iswbc", [1.5] * 4 + [0.5] * 4)):
         np.savez(tmp_path / "weights" / f"plain_seed0{suffix}.npz", weights=np.array(w), sources=sources)
-    rows = [{"trusted": "plain", "method": m, "seed": 0, "accuracy": 0.5} for m in ("iswbc", "iswbc_xfit")]
+    rows = [{"trusted": "plain", "method": m, "seed": 0, "accuracy": 0.5} for m in ("iswbc_paper", "iswbc")]
     md = write_report(cfg, "standin-digits", ["plain"], ["plain", "inverted"], rows)
-    xfit = md.split("ISW-BC, estimator `crossfit` (rows")[1]
-    assert "Mean weight per source domain, ISW-BC (rows" in md and "| plain | 6 | – | 0.01 |" in md
-    assert "| plain | 1.5 | – | 0.5 |" in xfit  # the second method's weights, under its own name
-    assert (tmp_path / "weight_histograms.png").is_file() and (tmp_path / "weight_histograms_iswbc_xfit.png").is_file()
+    named = md.split("ISW-BC, estimator `crossfit` (rows")[1]
+    assert "Mean weight per source domain, ISW-BC, paper's discriminator (rows" in md and "| plain | 6 | – | 0.01 |" in md
+    assert "| plain | 1.5 | – | 0.5 |" in named  # the second method's weights, under its own name
+    assert (tmp_path / "weight_histograms_iswbc_paper.png").is_file()
+    assert (tmp_path / "weight_histograms_iswbc.png").is_file()
 
 
 def test_benchmark_reads_a_domainnet_tree(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -299,7 +306,7 @@ def test_benchmark_reads_a_domainnet_tree(tmp_path: Path, capsys: pytest.Capture
         _write_tree(tmp_path / "dn" / d, list(PAPER_CLASSES), per_class=3, prefix=d)
     out = tmp_path / "out"
     main(*parse_args(["--data-root", str(tmp_path / "dn"), "--quick", "--no-pretrained", "--seeds", "0",
-                     "--methods", "nbcu,iswbc", "--out", str(out)]))
+                     "--methods", "nbcu,iswbc_paper", "--out", str(out)]))
     assert "STAND-IN" not in capsys.readouterr().out
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {(r["dataset"], r["trusted"]) for r in rows} == {("domainnet", "clipart"), ("domainnet", "real")}
@@ -316,7 +323,7 @@ def test_noisy_labels_on_an_image_folder_writes_weights_csv(tmp_path: Path) -> N
     # In-process (the benchmark test covers `python -m`): a second interpreter costs ~15 s of imports.
     main(*parse_args(["--image-folder", str(tmp_path / "imgs"), "--no-pretrained",
           "--image-size", "16", "--trusted-fraction", "0.2", "--noise-rate", "0.4", "--epochs", "3",
-          "--disc-epochs", "2", "--seeds", "0", "--out", str(out)]))
+          "--disc-epochs", "2", "--seeds", "0", "--estimator", TINY_ESTIMATOR, "--out", str(out)]))
     rows = list(csv.DictReader((out / "weights.csv").open()))
     assert len(rows) == 72  # one row per training image: 90 less the 18 test images
     assert list(rows[0]) == ["id", "weight", "given_label", "prediction", "trusted", "corrupted", "true_label"]
@@ -346,7 +353,7 @@ def test_noisy_labels_logs_every_run_and_its_config_round_trips(tmp_path: Path, 
     out = tmp_path / "noisy"
     command(["--image-folder", str(tmp_path / "imgs"), "--no-pretrained", "--image-size", "16", "--trusted-fraction",
              "0.3", "--noise-rate", "0.4", "--epochs", "2", "--disc-epochs", "1", "--seeds", "0", "--methods", "bc,iswbc",
-             "--no-progress", "--logger", logger, "--out", str(out)])  # fmt: skip
+             "--estimator", TINY_ESTIMATOR, "--no-progress", "--logger", logger, "--out", str(out)])  # fmt: skip
     assert_logged(out / "logs", logger, "noisy_labels", ["bc_s0", "iswbc_s0"], ["test/accuracy"])
     if logger == "csv":
         assert_logged(out / "logs", logger, "noisy_labels", ["iswbc_s0"], ["weights/ess"])
