@@ -51,6 +51,9 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
         assert float(row["mean_w_clean"]) > float(row["mean_w_corrupted"])
     assert "| pairflip:0.6 | iswbc |" in (tmp_path / "results.md").read_text()
     assert "| pairflip:0.6 | iswbc |" in proc.stdout
+    # The demo says where the suspects are and how to get the README's table.
+    assert f"{tmp_path / 'suspects_pairflip_0.6.png'}" in proc.stdout and "--seeds 0-9" in proc.stdout
+    assert len(proc.stdout.splitlines()) <= 40
     # One quiet progress view: a bar over the 5 runs, none of Lightning's per-run output.
     assert "runs: 5/5" in proc.stderr and "run 5/5: pairflip:0.6 oracle seed 0" in proc.stderr
     for noise in ("GPU available", "Tip", "Trainer.fit", "fitting the", "LeafSpec", "it/s"):
@@ -63,6 +66,16 @@ def test_job_runs_tiny_and_writes_its_table(tmp_path: Path) -> None:
     assert list(weights[0]) == ["id", "weight", "given_label", "prediction", "trusted", "corrupted"]
     assert all(float(r["weight"]) >= 0 for r in weights)
     assert (tmp_path / "suspects_pairflip_0.6.png").stat().st_size > 10_000
+
+
+def test_demo_defaults_to_one_seed_and_reads_seed_ranges() -> None:
+    from recipes.common.cli import CLI
+    from recipes.digits.run import Config
+
+    cli = CLI()
+    cli.add(Config)
+    assert cli.parse([]).make(Config).seeds == [0]
+    assert cli.parse(["--seeds", "0-9"]).make(Config).seeds == list(range(10))
 
 
 def test_job_rejects_unknown_method() -> None:
