@@ -7,10 +7,10 @@
   a weaker *deterministic* policy, recorded as it acted (its own states, its own actions; the
   corrupted part), as in D4RL's medium-expert sets. The committed experts have no earlier
   checkpoints, so the weaker policy is the expert with every weight array perturbed by a fixed
-  Gaussian draw, ``θ + σ · mean|θ| · G`` (σ = ``sigma``), the first draw (in a sequence seeded by the
-  cell's seed) whose return over two probe episodes is ``band`` (25-60%) of the expert's: a medium
-  policy, neither the expert nor one that falls at once (single draws at σ = 0.6 on Hopper scored
-  from 4 to 2900 against the expert's 2150).
+  Gaussian draw, ``θ + σ · mean|θ| · G``: the first draw (σ from :data:`SIGMAS` in turn, draws in a
+  sequence seeded by the cell's seed) whose return over two probe episodes lies 25-60% of the way
+  from the random policy's to the expert's: a medium policy, neither the expert nor one that falls
+  at once (single draws at σ = 0.6 on Hopper scored from 4 to 2900 against the expert's 2150).
 
 The trusted data are the first expert trajectory, every ``SUBSAMPLE``-th step (20 unless given: 50
 transitions; 1 is the paper's protocol), as in the MuJoCo recipe.
@@ -26,6 +26,8 @@ import numpy as np
 from torch import Tensor
 
 SETTINGS = ("noisy_expert", "expert_random", "worse")
+#: The perturbation sizes :func:`medium` tries, largest first (the MLP experts need smaller ones).
+SIGMAS = (0.6, 0.3, 0.15, 0.08, 0.04)
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,7 @@ class ControlData:
         is_corrupted: bool per supplementary transition.
         worse_return: ``worse``: the weaker policy's mean return over its recorded episodes (NaN otherwise).
         expert_return: the committed expert's measured mean return.
+        worse_sigma: ``worse``: the perturbation size of the weaker policy (NaN otherwise).
     """
 
     trusted: dict[str, Tensor]
@@ -45,6 +48,7 @@ class ControlData:
     is_corrupted: Tensor
     worse_return: float = float("nan")
     expert_return: float = float("nan")
+    worse_sigma: float = float("nan")
 
 
 def parse(spec: str) -> tuple[str, str, int]:
@@ -74,24 +78,27 @@ def weaker(expert: Any, sigma: float, seed: int, draw: int = 0) -> Any:
     return weak
 
 
-def medium(env: str, expert: Any, sigma: float, seed: int, band: tuple[float, float] = (0.25, 0.6), tries: int = 30) -> Any:
-    """The first perturbed expert (:func:`weaker`, draws 0, 1, ...) scoring within ``band`` of the expert's return
-    (relative to the random policy's) over two probe episodes.
+def medium(env: str, expert: Any, seed: int, sigmas: tuple[float, ...] = SIGMAS, band: tuple[float, float] = (0.25, 0.6),
+           draws: int = 10) -> tuple[Any, float]:  # fmt: skip
+    """The first perturbed expert (:func:`weaker`; each of ``sigmas`` in turn, draws 0, 1, ...) whose return
+    over two probe episodes lies within ``band`` of the way from the random policy's return to the
+    expert's; returns it and its σ.
 
     Raises:
-        RuntimeError: no draw in ``tries`` did (try another ``sigma``).
+        RuntimeError: no draw did (try other ``sigmas``).
     """
     from recipes.mujoco.data import collect, returns
 
     lo, hi = (expert.random_return + f * (expert.mean_return - expert.random_return) for f in band)
-    for draw in range(tries):
-        weak = weaker(expert, sigma, seed, draw)
-        if lo <= returns(collect(env, weak.act, 2, seed=30_000 + 100 * seed + draw)).mean() <= hi:
-            return weak
-    raise RuntimeError(f"no perturbation of the {env} expert at sigma={sigma} scored within {band} of it in {tries} draws")
+    for sigma in sigmas:
+        for draw in range(draws):
+            weak = weaker(expert, sigma, seed, draw)
+            if lo <= returns(collect(env, weak.act, 2, seed=30_000 + 100 * seed + draw)).mean() <= hi:
+                return weak, sigma
+    raise RuntimeError(f"no perturbation of the {env} expert at sigma in {sigmas} scored within {band} of it")
 
 
-def load(spec: str, seed: int, *, sigma: float = 0.6, n_worse: int = 15) -> ControlData:
+def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
     """The data of a control cell (see the module docstring), deterministic in ``(spec, seed)``."""
     from recipes.mujoco.experts import ensure_minari, load_expert
 
@@ -106,11 +113,12 @@ def load(spec: str, seed: int, *, sigma: float = 0.6, n_worse: int = 15) -> Cont
 
     eid, _ = ensure_minari(env)
     source = load_minari(eid)
-    weak = collect(env, medium(env, expert, sigma, seed).act, n_worse, seed=20_000 + 100 * seed)
+    policy, sigma = medium(env, expert, seed)
+    weak = collect(env, policy.act, n_worse, seed=20_000 + 100 * seed)
     supp, row = [], 0
     for t in [*source[1:11], *weak]:
         supp.append({**t, "row": np.arange(row, row + len(t["reward"]))})
         row += len(t["reward"])
     corrupted = np.concatenate([np.full(len(t["reward"]), i >= 10) for i, t in enumerate(supp)])
     d = make_own(source[:1], supp, corrupted, subsample=every)
-    return ControlData(d.expert, d.supplementary, d.is_corrupted, float(returns(weak).mean()), expert.mean_return)
+    return ControlData(d.expert, d.supplementary, d.is_corrupted, float(returns(weak).mean()), expert.mean_return, sigma)

@@ -180,7 +180,7 @@ def run_weights(cell: str, estimator: str, seed: int) -> dict[str, Any]:
     wall = round(time.time() - start, 2)
     is_trusted = torch.arange(len(w)) < len(d.trusted["action"])
     return {"suite": "weights", "cell": cell, "estimator": estimator, "seed": seed, "wall_s": wall,
-            "worse_return": d.worse_return, "expert_return": d.expert_return,
+            "worse_return": d.worse_return, "worse_sigma": d.worse_sigma, "expert_return": d.expert_return,
             **report.weight_quality(w, is_trusted, d.is_corrupted)}  # fmt: skip
 
 
