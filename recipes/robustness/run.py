@@ -69,8 +69,9 @@ class Config:
         paper: ``iswbc_paper``'s estimator, the paper's in-sample discriminator with its options.
         paper_input: ``classifier``: the paper's discriminator sees the classifier's own penultimate
             features (gradient stopped) and is refitted every 10 epochs, Adam 1e-3, weight decay 1e-4
-            (the digits recipe's ``iswbc_paper``); ``pixels``: it sees [pixels, one-hot label], fitted
-            once before training.
+            (the digits recipe's ``iswbc_paper``, but at the estimator's own batch of 256 where that
+            recipe draws 64, and with ``delta`` where it has none); ``pixels``: it sees [pixels,
+            one-hot label], fitted once before training.
         clip_max: both ISW-BC methods: cap on the weights (the digits recipe's).
         delta: both ISW-BC methods: weights under it are dropped (the paper's δ; the digits recipe's).
         control: weight-only MuJoCo cells, ``ENV:SETTING[:SUBSAMPLE]`` (``recipes/robustness/control.py``).
