@@ -190,3 +190,23 @@ def test_suite_runs_tiny_writes_its_table_and_the_report_regenerates_from_run_fi
     assert "0 runs to do, 12 done already" in capsys.readouterr().out
     for noise in ("GPU available", "Tip", "Trainer.fit"):  # one quiet view: none of Lightning's banners
         assert noise not in proc.stdout + proc.stderr, noise
+
+
+def test_control_cells_parse_and_the_weaker_policy_is_a_fixed_perturbation_of_the_expert() -> None:
+    from recipes.robustness.control import parse as parse_control
+    from recipes.robustness.control import weaker
+
+    assert parse_control("Hopper-v5:worse") == ("Hopper-v5", "worse", 20)
+    assert parse_control("Hopper-v5:noisy_expert:1") == ("Hopper-v5", "noisy_expert", 1)
+    with pytest.raises(ValueError, match="SETTING one of"):
+        parse_control("Hopper-v5:full_replay")
+    with pytest.raises(ValueError, match="positive whole number"):
+        parse_control("Hopper-v5:worse:0")
+    pytest.importorskip("gymnasium")
+    from recipes.mujoco.experts import load_expert
+
+    expert = load_expert("Hopper-v5")
+    a, b, c = weaker(expert, 0.3, seed=0), weaker(expert, 0.3, seed=0), weaker(expert, 0.3, seed=0, draw=1)
+    assert np.array_equal(a.weight, b.weight) and not np.array_equal(a.weight, c.weight)
+    delta = a.weight - expert.weight
+    assert np.abs(delta).mean() == pytest.approx(0.3 * np.abs(expert.weight).mean() * np.sqrt(2 / np.pi), rel=0.3)
