@@ -74,6 +74,9 @@ class CrossFitDiscriminator(RatioEstimator):
         check_common(folds, steps, batch_size)
         if check_every < 1 or holdout_size < 1:
             raise ValueError(f"`check_every` and `holdout_size` should be >= 1, got {check_every} and {holdout_size}")
+        if not early_stopping and (check_every != 50 or holdout_size != 2048):
+            raise ValueError("`check_every` and `holdout_size` are read by early stopping only: set early_stopping=True "
+                             "or drop them")  # fmt: skip
         self.early_stopping, self.check_every, self.holdout_size = early_stopping, check_every, holdout_size
         self.calibrate = calibrate
         self.folds, self.steps, self.batch_size = folds, steps, batch_size
@@ -227,6 +230,9 @@ class ConditionalRatio(RatioEstimator):
             raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
         if marginal_floor < 0:
             raise ValueError(f"`marginal_floor` should be >= 0, got {marginal_floor}")
+        if residual and marginal_floor != 0:
+            raise ValueError("`marginal_floor` bounds the divided-out state ratio of residual=False; the residual fit "
+                             "reads none: drop it or set residual=False")  # fmt: skip
         self.marginal_power, self.max_log_ratio, self.marginal_floor = marginal_power, max_log_ratio, marginal_floor
         self.residual = residual
         self.folds, self.steps, self.batch_size, self.hidden_sizes = folds, steps, batch_size, tuple(hidden_sizes)

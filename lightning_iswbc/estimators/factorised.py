@@ -95,6 +95,9 @@ class FactorisedClassifierRatio(RatioEstimator):
             raise ValueError(f"`rounds` should be >= 0 and `refine_steps` >= 1, got {rounds} and {refine_steps}")
         if not 0.0 <= marginal_power <= 1.0:
             raise ValueError(f"`marginal_power` should be in [0, 1], got {marginal_power}")
+        if rounds == 0 and (refine_steps != 1000 or select_below != 0.5 or clip != 10.0 or refine not in ("auto", "weighted")):
+            raise ValueError("`refine_steps`, `select_below`, `clip` and `refine` configure the refinement rounds, and "
+                             "rounds=0 runs none: drop them or set rounds >= 1")  # fmt: skip
         self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
         self.select_below, self.clip, self.marginal_power = select_below, clip, marginal_power

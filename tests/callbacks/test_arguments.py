@@ -30,16 +30,16 @@ from lightning_iswbc import (
     make_union,
 )
 
-#: Tiny settings of every named estimator (the walk is over the callback's arguments).
+#: Tiny settings of every named estimator (the walk is over the callback's arguments). "auto" is
+#: one of the others, picked by the data's kind, and has no option of its own.
 ESTIMATORS = {
-    "auto": "auto",
-    "paper": "paper@steps=10@hidden_sizes=8@batch_size=16",
+    "paper": "paper@hidden_sizes=8",
     "crossfit": "crossfit@steps=10@hidden_sizes=8@batch_size=16@folds=3",
     "conditional": "conditional@steps=10@hidden_sizes=8@batch_size=16@folds=3",
     "factorised": "factorised@steps=10@refine_steps=5@rounds=1@hidden_sizes=8@batch_size=16@folds=3",
     "mixture": "mixture@steps=10@refine_steps=5@rounds=1@hidden_sizes=8@batch_size=16@folds=3",
 }
-DISCRETE = {"factorised", "auto", "paper", "crossfit"}
+DISCRETE = {"factorised", "paper", "crossfit"}
 
 
 def data(discrete: bool) -> tuple[dict, dict]:
@@ -130,7 +130,7 @@ def test_every_discriminator_callback_argument_changes_the_result_or_raises(name
 def test_the_baselines_callback_arguments_change_the_result_or_raise() -> None:
     for cls, rule, discrete in ((DWBCCallback, DWBC(update_every=1), True), (DemoDICECallback, DemoDICE(), False)):
         if cls is DemoDICECallback:
-            from test_demodice import TinyPolicy, chain_problem
+            from callbacks.test_demodice import TinyPolicy, chain_problem
 
             expert, supp, _ = chain_problem(n_traj=4)
         else:
@@ -185,8 +185,10 @@ def test_fit_weights_arguments_are_used_or_refused() -> None:
     expert, supp = data(True)
     base = fit_weights(expert, supp, ESTIMATORS["crossfit"], target_embedding="onehot").weights
     for kw in ({"seed": 1}, {"postprocess": {"clip_max": 0.5}}, {"target_embedding": OneHotEmbedding(4)}):
+        kw = {"target_embedding": "onehot", **kw}
         assert changed(fit_weights(expert, supp, ESTIMATORS["crossfit"], **kw).weights, base), kw  # type: ignore[arg-type]
     for kw in ({"input_key": "nope"}, {"target_key": "nope"}, {"target_embedding": "identity"}):
+        kw = {"target_embedding": "onehot", **kw}
         with pytest.raises((KeyError, ValueError)):
             fit_weights(expert, supp, ESTIMATORS["crossfit"], **kw)  # type: ignore[arg-type]
     same = fit_weights(expert, supp, ESTIMATORS["crossfit"], target_embedding="onehot", inference_batch_size=7).weights

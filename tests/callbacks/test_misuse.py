@@ -178,3 +178,47 @@ def test_one_hot_labels_and_nan_labels_name_the_fix() -> None:
     cb = DiscriminatorCallback(e, union, target_embedding="onehot", estimator="paper", schedule="joint")
     with pytest.raises(ValueError, match="non-negative integers, but union sample 69 has nan"):
         quiet_trainer(max_steps=1, callbacks=[cb]).fit(TinyClassifier(), DataLoader(union, batch_size=16))
+
+
+def test_arguments_that_were_silently_ignored_now_raise_or_take_effect() -> None:
+    from lightning_iswbc.estimators import EPISODIC_DEFAULT, make_estimator
+
+    expert, supp, _ = label_noise_problem()
+    union = make_union(expert, supp)
+    # Options of one estimator are not the callback's: a misplaced one is refused by Python itself.
+    for kw in ({"batch_size": 7}, {"optimizer_kwargs": {"lr": 10.0}}, {"hidden_sizes": (128, 128)}):
+        with pytest.raises(TypeError, match="unexpected keyword argument"):
+            DiscriminatorCallback(expert, union, target_embedding="onehot", **kw)
+    # An option string and an explicit argument that disagree.
+    with pytest.raises(ValueError, match="'hidden_sizes' is given twice with different values"):
+        make_estimator(EPISODIC_DEFAULT, hidden_sizes=(128, 128))
+    # Options that another option switches off.
+    for spec, match in (("crossfit@holdout_size=10", "read by early stopping only"),
+                        ("conditional@residual=true@marginal_floor=0.1", "reads none"),
+                        ("factorised@rounds=0@refine_steps=3", "rounds=0 runs none"),
+                        ("mixture@max_leak=0.2", "read only by outlier='auto'"),
+                        ("mixture@floor_rounds=1", "the EM floor, which is off"),
+                        ("factorised@marginal_power=0", None)):  # fmt: skip
+        if match is None:
+            make_estimator(spec)
+            continue
+        with pytest.raises(ValueError, match=match):
+            make_estimator(spec)
+
+
+def test_float64_data_is_converted_once_with_a_warning_or_refused_with_the_fix() -> None:
+    expert, supp, _ = label_noise_problem()
+    e64 = {"obs": expert["obs"].double(), "action": expert["action"]}
+    with pytest.warns(UserWarning, match="float64; converted to float32"):
+        union = make_union(e64, supp)
+    assert union.tensors["obs"].dtype == torch.float32
+
+    class Doubles(torch.utils.data.Dataset):
+        def __len__(self) -> int:
+            return 4
+
+        def __getitem__(self, i: int) -> dict:
+            return {"obs": torch.zeros(4, dtype=torch.float64), "action": torch.tensor(0)}
+
+    with pytest.raises(ValueError, match=r"returns float64 tensors \(obs\).*Return float32"):
+        make_union(Doubles(), supp)
