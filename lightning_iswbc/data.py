@@ -258,14 +258,16 @@ def make_union(
         (6, 2, [True, False])
     """
     e = TensorDictDataset(_float32(expert, "expert")) if isinstance(expert, Mapping) else expert
-    s = TensorDictDataset(_float32(supplementary, "supplementary")) if isinstance(supplementary, Mapping) else supplementary
+    s = (TensorDictDataset(_float32(supplementary, "supplementary")) if isinstance(supplementary, Mapping)
+         else supplementary)
     for name, ds in (("expert", e), ("supplementary", s)):
         if not isinstance(ds, TensorDictDataset) and _length(ds, name):
             doubles = [k for k, v in ds[0].items() if isinstance(v, Tensor) and v.dtype == torch.float64]
             if doubles:
-                raise ValueError(f"the {name} dataset returns float64 tensors ({', '.join(doubles)}); a float32 module "
-                                 "would fail on them (mat1 and mat2 must have the same dtype). Return float32 from its "
-                                 "__getitem__ (tensor.float()), or pass a dict of tensors, which make_union converts")  # fmt: skip
+                raise ValueError(f"the {name} dataset returns float64 tensors ({', '.join(doubles)}); a float32 "
+                                 "module would fail on them (mat1 and mat2 must have the same dtype). Return float32 "
+                                 "from its __getitem__ (tensor.float()), or pass a dict of tensors, which make_union "
+                                 "converts")  # fmt: skip
     n_e, n_s = _length(e, "expert"), _length(s, "supplementary")
     if n_e > n_s:
         warnings.warn(

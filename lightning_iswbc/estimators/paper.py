@@ -121,6 +121,10 @@ class PaperDiscriminator(RatioEstimator):
                     self.network_ = Discriminator(ctx.input_dim(), ctx.target_embedding, hidden_sizes=self.hidden_sizes)
             kwargs = {"lr": 3e-4} if self.optimizer_kwargs is None else dict(self.optimizer_kwargs)
             self.optimizer_ = self.optimizer_class(self.network_.parameters(), **kwargs)
+        elif self.network is None and (self.network_.input_dim, self.network_.target_embedding.out_dim) != (
+                ctx.input_dim(), ctx.target_embedding.out_dim):  # fmt: skip
+            raise ValueError("this PaperDiscriminator was built for data of another shape (another input or target "
+                             "embedding); give each fit its own estimator: estimator.clone()")  # fmt: skip
         self.network_.to(ctx.device)
 
     def logits(self, ctx: FitContext, batch: Mapping[str, Any]) -> Tensor:

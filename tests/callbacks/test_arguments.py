@@ -127,58 +127,63 @@ def test_every_discriminator_callback_argument_changes_the_result_or_raises(name
             assert changed(seen, base), f"{arg}={value!r} did not change what the learner got with estimator {name!r}"
 
 
-def test_the_baselines_callback_arguments_change_the_result_or_raise() -> None:
-    for cls, rule, discrete in ((DWBCCallback, DWBC(update_every=1), True), (DemoDICECallback, DemoDICE(), False)):
-        if cls is DemoDICECallback:
-            from callbacks.test_demodice import TinyPolicy, chain_problem
+def _baseline_run(cls: type, expert: dict, union: Any, **kw: Any) -> tuple[Any, torch.Tensor]:
+    """Three steps of a tiny learner under a baseline's callback; the batch weights it saw."""
+    from callbacks.test_demodice import TinyPolicy
 
-            expert, supp, _ = chain_problem(n_traj=4)
+    cb = cls(expert, union, **kw)
+    model = TinyClassifier() if cls is DWBCCallback else TinyPolicy()
+    seen: list[torch.Tensor] = []
+    original = model.training_step
+
+    def step(batch: dict, batch_idx: int) -> torch.Tensor:
+        seen.append(batch["weight"].detach().clone())
+        return original(batch, batch_idx)
+
+    model.training_step = step  # type: ignore[method-assign]
+    loader = DataLoader(union, batch_size=16, collate_fn=batch_collate, sampler=kw.get("sampler"))
+    quiet_trainer(max_steps=3, callbacks=[cb]).fit(model, loader)
+    return cb, torch.cat(seen)
+
+
+@pytest.mark.parametrize("cls", [DWBCCallback, DemoDICECallback])
+def test_the_baselines_callback_arguments_change_the_result_or_raise(cls: type) -> None:
+    discrete = cls is DWBCCallback
+    if discrete:
+        expert, supp = data(True)
+    else:
+        from callbacks.test_demodice import chain_problem
+
+        expert, supp, _ = chain_problem(n_traj=4)
+    union = make_union(expert, supp)
+    kw0: dict[str, Any] = {"target_embedding": "onehot" if discrete else "identity"}
+    fresh = (lambda: {"rule": DWBC(update_every=1)}) if discrete else dict  # a rule holds its fitted networks
+    _, base = _baseline_run(cls, expert, union, **kw0, **fresh())
+    variants = {
+        "rule": DWBC(update_every=1, alpha=2.0) if discrete else DemoDICE(alpha=1.0),
+        "input_key": "nope",
+        "target_key": "nope",
+        "target_embedding": OneHotEmbedding(4) if discrete else "onehot",
+        "shared_backbone": True,
+        "sampler": ImportanceWeightedSampler(torch.ones(len(union)), num_samples=len(union), seed=0),
+        "seed": 1,
+        "name": "other",
+        "inference_batch_size": 7,
+    }
+    assert set(variants) == set(own_parameters(cls))
+    for arg, value in variants.items():
+        try:
+            cb, seen = _baseline_run(cls, expert, union, **{**kw0, **fresh(), arg: value})
+        except (ValueError, KeyError, TypeError):
+            continue
+        if arg == "name":
+            assert cb.state_key != cls(expert, union, **kw0).state_key
+        elif arg == "inference_batch_size":
+            assert cb.context().inference_batch_size == 7
+        elif arg == "sampler":
+            assert torch.equal(seen, torch.ones_like(seen))
         else:
-            expert, supp = data(True)
-        union = make_union(expert, supp)
-        kw0: dict[str, Any] = {"target_embedding": "onehot" if discrete else "identity"}
-
-        def go(**kw: Any) -> tuple[Any, torch.Tensor]:
-            cb = cls(expert, union, **{**kw0, **kw})
-            model = TinyClassifier() if cls is DWBCCallback else TinyPolicy()
-            seen: list[torch.Tensor] = []
-            original = model.training_step
-
-            def step(batch: dict, batch_idx: int) -> torch.Tensor:
-                seen.append(batch["weight"].detach().clone())
-                return original(batch, batch_idx)
-
-            model.training_step = step  # type: ignore[method-assign]
-            quiet_trainer(max_steps=3, callbacks=[cb]).fit(model, DataLoader(union, batch_size=16, collate_fn=batch_collate,
-                                                                            sampler=kw.get("sampler")))  # fmt: skip
-            return cb, torch.cat(seen)
-
-        _, base = go()
-        variants = {
-            "rule": DWBC(update_every=1, alpha=2.0) if cls is DWBCCallback else DemoDICE(alpha=1.0),
-            "input_key": "nope",
-            "target_key": "nope",
-            "target_embedding": OneHotEmbedding(4) if discrete else "onehot",
-            "shared_backbone": True,
-            "sampler": ImportanceWeightedSampler(torch.ones(len(union)), num_samples=len(union), seed=0),
-            "seed": 1,
-            "name": "other",
-            "inference_batch_size": 7,
-        }
-        assert set(variants) == set(own_parameters(cls))
-        for arg, value in variants.items():
-            try:
-                cb, seen = go(**{arg: value})
-            except (ValueError, KeyError, TypeError):
-                continue
-            if arg == "name":
-                assert cb.state_key != cls(expert, union, **kw0).state_key
-            elif arg == "inference_batch_size":
-                assert cb.context().inference_batch_size == 7
-            elif arg == "sampler":
-                assert torch.equal(seen, torch.ones_like(seen))
-            else:
-                assert changed(seen, base), f"{cls.__name__}({arg}={value!r}) did not change the weights"
+            assert changed(seen, base), f"{cls.__name__}({arg}={value!r}) did not change the weights"
 
 
 def test_fit_weights_arguments_are_used_or_refused() -> None:
