@@ -1,5 +1,6 @@
 """Pure tensor maths of importance-weighted learning: no Lightning, no state."""
 
+from lightning_iswbc.functional.channel import fit_label_channel, through_channel
 from lightning_iswbc.functional.demodice import (
     demodice_advantage,
     demodice_nu_loss,
@@ -36,11 +37,13 @@ __all__ = [
     "dwbc_discriminator_loss",
     "dwbc_weights",
     "effective_sample_size",
+    "fit_label_channel",
     "gradient_penalty_interpolates",
     "gradient_penalty_points",
     "importance_weights",
     "rank_auc",
     "self_normalize",
     "threshold_weights",
+    "through_channel",
     "weighted_nll",
 ]
