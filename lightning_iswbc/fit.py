@@ -15,7 +15,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from torchmetrics.functional.classification import binary_auroc
 
-from lightning_iswbc.data import UnionDataset, make_union
+from lightning_iswbc.data import TensorDictDataset, UnionDataset, make_union
 from lightning_iswbc.discriminator import TargetEmbedding
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator
 from lightning_iswbc.estimators.registry import make_estimator
@@ -160,7 +160,7 @@ def fit_weights(trusted: Dataset[Any] | Mapping[str, Tensor], supplementary: Dat
         if is_corrupted is not None:
             raise ValueError("`is_corrupted` goes to make_union when a union is passed: "
                              "make_union(trusted, supp, is_corrupted=...)")
-        n_t = len(trusted)  # type: ignore[arg-type]
+        n_t = len(TensorDictDataset(trusted)) if isinstance(trusted, Mapping) else len(trusted)  # type: ignore[arg-type]
         if n_t != union.num_expert:
             raise ValueError(f"the trusted set has {n_t} samples but the union's trusted part has {union.num_expert}: "
                              "build the union with make_union(trusted, supplementary) from the same trusted set")  # fmt: skip

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import lightning as L
 import pytest
 import torch
 from helpers import TinyClassifier, TinyRegressor, action_noise_problem, label_noise_problem, quiet_trainer
@@ -668,3 +667,17 @@ def test_fits_read_the_same_batches_with_and_without_the_union_table(monkeypatch
     streamed = fit_weights(expert, supp, est, bad=bad, target_embedding="identity").weights
     assert with_table is not None and streamed is not None
     torch.testing.assert_close(with_table, streamed)
+
+
+def test_fit_weights_takes_a_ready_union_with_the_trusted_dict() -> None:
+    expert, supp, bad = label_noise_problem(n_e=20, n_s=60)
+    union = make_union(expert, supp, is_corrupted=bad)
+    est = "crossfit@steps=5@folds=3@hidden_sizes=4"
+    a = fit_weights(expert, union, est, target_embedding="onehot")
+    b = fit_weights(expert, supp, est, bad=bad, target_embedding="onehot")
+    torch.testing.assert_close(a.weights, b.weights)
+    assert a.metrics().keys() == b.metrics().keys()
+    with pytest.raises(ValueError, match="`is_corrupted` goes to make_union"):
+        fit_weights(expert, union, est, bad=bad, target_embedding="onehot")
+    with pytest.raises(ValueError, match="the trusted set has 5 samples but the union's trusted part has 20"):
+        fit_weights({k: v[:5] for k, v in expert.items()}, union, est, target_embedding="onehot")
