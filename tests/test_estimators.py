@@ -681,3 +681,42 @@ def test_fit_weights_takes_a_ready_union_with_the_trusted_dict() -> None:
         fit_weights(expert, union, est, bad=bad, target_embedding="onehot")
     with pytest.raises(ValueError, match="the trusted set has 5 samples but the union's trusted part has 20"):
         fit_weights({k: v[:5] for k, v in expert.items()}, union, est, target_embedding="onehot")
+
+
+def covariate_shift_problem(n_e: int = 200, n_s: int = 1000, shift: bool = True, seed: int = 0):  # type: ignore[no-untyped-def]
+    """Labels clean everywhere (y = [x0 > 0]); trusted x ~ N(0, I), supplementary x from 0.2 N(0, I)
+    + 0.8 N(0, 4I) (or N(0, I) without the shift): the true d_E / d_U on every union sample."""
+    g = torch.Generator().manual_seed(seed)
+    xe = torch.randn(n_e, 2, generator=g)
+    wide = (torch.rand(n_s, generator=g) >= 0.2) & shift
+    xs = torch.where(wide[:, None], 2 * torch.randn(n_s, 2, generator=g), torch.randn(n_s, 2, generator=g))
+    x = torch.cat([xe, xs]).double()
+
+    def density(s: float) -> torch.Tensor:
+        return (-0.5 * (x / s).pow(2).sum(1)).exp() / s**2
+
+    d_s = 0.2 * density(1.0) + 0.8 * density(2.0) if shift else density(1.0)
+    true = density(1.0) / ((n_e * density(1.0) + n_s * d_s) / (n_e + n_s))
+    label = lambda z: (z[:, 0] > 0).long()  # noqa: E731
+    return {"obs": xe, "action": label(xe)}, {"obs": xs, "action": label(xs)}, true
+
+
+def test_auto_follows_the_input_ratio_under_covariate_shift(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Through "auto": the input-shift test fires and the weights follow d_E/d_U (the factorised part
+    shrunk to a quick fit for the test's time; the input ratio is the default's own)."""
+    import lightning_iswbc.estimators.auto as auto
+
+    monkeypatch.setattr(auto, "DISCRETE_DEFAULT", "factorised@steps=100@rounds=0")
+    expert, supp, true = covariate_shift_problem()
+    r = fit_weights(expert, supp, "auto", target_embedding="onehot")
+    assert r.diagnostics["disc/input_shift"] == 1.0 and r.diagnostics["disc/input_shift_z"] > 5
+    w = r.weights.double()
+    ranks = torch.stack([w.argsort().argsort(), true.argsort().argsort()]).double()
+    assert float(torch.corrcoef(ranks)[0, 1]) >= 0.9
+    assert 0.75 <= float(w[:200].mean() / true[:200].mean()) <= 1.25
+    # No shift: the test stays quiet and the weights are the factorised ratio's alone.
+    expert, supp, _ = covariate_shift_problem(shift=False)
+    r = fit_weights(expert, supp, "auto", target_embedding="onehot")
+    assert r.diagnostics["disc/input_shift"] == 0.0
+    alone = fit_weights(expert, supp, "factorised@steps=100@rounds=0", target_embedding="onehot")
+    torch.testing.assert_close(r.weights, alone.weights)

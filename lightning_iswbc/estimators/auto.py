@@ -8,6 +8,7 @@ from torch import Tensor
 
 from lightning_iswbc.data import has_field
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator
+from lightning_iswbc.functional.weights import rank_auc
 
 __all__ = ["CONTINUOUS_DEFAULT", "DISCRETE_DEFAULT", "EPISODIC_DEFAULT", "AutoEstimator"]
 
@@ -26,6 +27,13 @@ EPISODIC_DEFAULT = ("mixture@outlier=auto@pool_episodes=auto"
 CONTINUOUS_DEFAULT = "conditional"
 
 
+#: The input-only ratio that the input-shift test fits (discrete targets).
+INPUT_RATIO = "crossfit@use_target=false@early_stopping=true@calibrate=true"
+#: The input-shift test fires when the held-out input-only discriminator ranks the trusted samples
+#: above the supplementary ones this many standard errors beyond chance (``rank_auc``'s z).
+SHIFT_Z = 3.0
+
+
 class AutoEstimator(RatioEstimator):
     """The default: one of the estimators, picked by the data's kind when it is fitted.
 
@@ -33,6 +41,15 @@ class AutoEstimator(RatioEstimator):
     continuous targets with episode starts in the union (field ``is_init``) :data:`EPISODIC_DEFAULT`,
     other continuous targets :data:`CONTINUOUS_DEFAULT`. The estimator it fitted is
     :attr:`selected_`; the diagnostics are its own plus ``disc/selected/<name>`` = 1.
+
+    For discrete targets the factorised ratio ``p_E(y|x) / p_U(y|x)`` assumes that trusted and
+    supplementary inputs share one distribution. So a cross-fitted input-only discriminator is fitted
+    too, and where its held-out logits rank the trusted samples above the supplementary ones beyond
+    chance (``z > SHIFT_Z``; logged as ``disc/input_shift_auc``, ``disc/input_shift_z`` and
+    ``disc/input_shift``, 1 or 0), its input ratio ``d_E(x) / d_U(x)`` is multiplied in: under
+    covariate shift, or with supplementary rows from elsewhere, the weights then follow the trusted
+    inputs. (Continuous targets are left alone: a trusted trajectory covers a narrow slice of the
+    states by design, and their estimators divide the state ratio out or ignore it.)
 
     Example:
         >>> AutoEstimator().name
@@ -44,6 +61,7 @@ class AutoEstimator(RatioEstimator):
     def __init__(self) -> None:
         super().__init__()
         self.selected_: RatioEstimator | None = None
+        self.input_ratio_: RatioEstimator | None = None
 
     def choose(self, ctx: FitContext) -> str:
         """The option string of the estimator this data gets."""
@@ -59,6 +77,19 @@ class AutoEstimator(RatioEstimator):
             self.selected_, self._spec = make_estimator(spec), spec
         log_w = self.selected_.fit(ctx)
         self.diagnostics = {**self.selected_.diagnostics, f"disc/selected/{self.selected_.name}": 1.0}
+        if ctx.num_classes is not None:
+            if self.input_ratio_ is None:
+                from lightning_iswbc.estimators.registry import make_estimator
+
+                self.input_ratio_ = make_estimator(INPUT_RATIO)
+            log_m = self.input_ratio_.fit(ctx)
+            is_e = ctx.union.is_expert.to(log_m.device)
+            auc, z = rank_auc(log_m, is_e)
+            shift = float(z) > SHIFT_Z
+            self.diagnostics |= {**self.input_ratio_.diagnostics, "disc/input_shift_auc": float(auc),
+                                 "disc/input_shift_z": float(z), "disc/input_shift": float(shift)}  # fmt: skip
+            if shift:
+                log_w = log_w + log_m.to(log_w.device)
         self._fits += 1
         return log_w
 
