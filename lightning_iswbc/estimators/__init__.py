@@ -14,7 +14,6 @@ One module per family, each readable top to bottom:
 - :mod:`~lightning_iswbc.estimators.mixture`: the action-noise mixture (``"mixture"``);
 - :mod:`~lightning_iswbc.estimators.compose`: products and episode pooling;
 - :mod:`~lightning_iswbc.estimators.auto`: the default (``"auto"``);
-- :mod:`~lightning_iswbc.estimators.select`: the candidate the held-out trusted data prefer (``"select"``);
 - :mod:`~lightning_iswbc.estimators.registry`: names and option strings (:func:`make_estimator`).
 """
 
@@ -27,7 +26,6 @@ from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
 from lightning_iswbc.estimators.registry import ESTIMATORS, REGISTRY, make_estimator
-from lightning_iswbc.estimators.select import HeldOutSelection
 from lightning_iswbc.functional.channel import fit_label_channel
 
 __all__ = [
@@ -44,7 +42,6 @@ __all__ = [
     "FactorisedClassifierRatio",
     "FitContext",
     "FoldSplit",
-    "HeldOutSelection",
     "MixtureActionRatio",
     "PaperDiscriminator",
     "ProductRatio",

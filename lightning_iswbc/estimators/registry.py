@@ -17,7 +17,6 @@ from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscri
 from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
-from lightning_iswbc.estimators.select import HeldOutSelection
 
 __all__ = ["ESTIMATORS", "REGISTRY", "make_estimator"]
 
@@ -29,7 +28,6 @@ REGISTRY: dict[str, type[RatioEstimator]] = {
     "conditional": ConditionalRatio,
     "factorised": FactorisedClassifierRatio,
     "mixture": MixtureActionRatio,
-    "select": HeldOutSelection,
 }
 ESTIMATORS = tuple(REGISTRY)
 #: Option words that are values, not numbers.

@@ -29,7 +29,7 @@ class HeldOutSelection(RatioEstimator):
     0 elsewhere) and ``"nbcu"`` (1 everywhere) compete as candidates too, so the selection can fall
     back to either. The candidates' weights are fitted once on the whole union, held-out folds
     included, so an in-sample candidate (``"paper"``) has seen the trusted samples it is scored on
-    through its weights, not through the classifier.
+    through its weights and is favoured: it is not among the default candidates.
 
     For discrete targets (labels, discrete actions) only: the criterion is a classifier's
     log-likelihood. With one trusted trajectory in control, no held-out criterion tried agreed with
@@ -48,7 +48,7 @@ class HeldOutSelection(RatioEstimator):
 
     name = "select"
 
-    def __init__(self, candidates: Sequence[str] = ("bc", "nbcu", "auto", "paper@steps=300", "crossfit"), folds: int = 4,
+    def __init__(self, candidates: Sequence[str] = ("bc", "nbcu", "auto", "crossfit"), folds: int = 4,
                  steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3,
                  clip: float = 10.0) -> None:  # fmt: skip
         super().__init__()
