@@ -47,9 +47,8 @@ def data(discrete: bool) -> tuple[dict, dict]:
     return e, s
 
 
-def run(cb: Any, discrete: bool, sampler: ImportanceWeightedSampler | None = None) -> tuple[Any, torch.Tensor]:
-    """Two epochs of a tiny learner; the batch weights it saw, in order."""
-    model = TinyClassifier() if discrete else TinyRegressor()
+def learn(cb: Any, model: Any, loader: DataLoader, **trainer: Any) -> tuple[Any, torch.Tensor]:
+    """Fit ``model`` under ``cb``; the batch weights it saw, in order."""
     seen: list[torch.Tensor] = []
     original = model.training_step
 
@@ -57,11 +56,15 @@ def run(cb: Any, discrete: bool, sampler: ImportanceWeightedSampler | None = Non
         seen.append(batch["weight"].detach().clone())
         return original(batch, batch_idx)
 
-    model.training_step = step  # type: ignore[method-assign]
-    loader = DataLoader(cb.union, batch_size=32, collate_fn=batch_collate, sampler=sampler,
-                        shuffle=False)  # fmt: skip
-    quiet_trainer(max_epochs=2, callbacks=[cb]).fit(model, loader)
+    model.training_step = step
+    quiet_trainer(callbacks=[cb], **trainer).fit(model, loader)
     return cb, torch.cat(seen)
+
+
+def run(cb: Any, discrete: bool, sampler: ImportanceWeightedSampler | None = None) -> tuple[Any, torch.Tensor]:
+    """Two epochs of a tiny learner; the batch weights it saw, in order."""
+    loader = DataLoader(cb.union, batch_size=32, collate_fn=batch_collate, sampler=sampler, shuffle=False)
+    return learn(cb, TinyClassifier() if discrete else TinyRegressor(), loader, max_epochs=2)
 
 
 def changed(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -131,19 +134,9 @@ def _baseline_run(cls: type, expert: dict, union: Any, **kw: Any) -> tuple[Any, 
     """Three steps of a tiny learner under a baseline's callback; the batch weights it saw."""
     from callbacks.test_demodice import TinyPolicy
 
-    cb = cls(expert, union, **kw)
     model = TinyClassifier() if cls is DWBCCallback else TinyPolicy()
-    seen: list[torch.Tensor] = []
-    original = model.training_step
-
-    def step(batch: dict, batch_idx: int) -> torch.Tensor:
-        seen.append(batch["weight"].detach().clone())
-        return original(batch, batch_idx)
-
-    model.training_step = step  # type: ignore[method-assign]
     loader = DataLoader(union, batch_size=16, collate_fn=batch_collate, sampler=kw.get("sampler"))
-    quiet_trainer(max_steps=3, callbacks=[cb]).fit(model, loader)
-    return cb, torch.cat(seen)
+    return learn(cls(expert, union, **kw), model, loader, max_steps=3)
 
 
 @pytest.mark.parametrize("cls", [DWBCCallback, DemoDICECallback])
