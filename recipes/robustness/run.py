@@ -250,7 +250,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     cli.add(GridOptions, skip=("logger",), defaults={"out": "runs/robustness"})
     args = cli.parse(argv)
     mode, opts = args.make(Mode), args.make(GridOptions)
-    cfg = replace(Config(), **(QUICK if mode.quick else {}), **args.given(Config))
+    cfg = replace(Config(), **{**(QUICK if mode.quick else {}), **args.given(Config)})
     if cfg.paper_input not in ("classifier", "pixels"):
         cli.error(f"--paper-input should be 'classifier' or 'pixels', got {cfg.paper_input!r}")
     for m in cfg.methods:

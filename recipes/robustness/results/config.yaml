@@ -1,20 +1,8 @@
 cells:
-- symmetric:0.4@100
-- pairflip:0.45@100
-- concentrated:0.6@100
-- instance@100
-- ood:0.3@100
 - covariate@100
-- symmetric:0.4@10
-- symmetric:0.4@1000
-- instance@10
-- instance@1000
+- ood:0.3@100
 methods:
-- bc
-- nbcu
 - iswbc
-- iswbc_paper
-- oracle
 seeds:
 - 0
 - 1
@@ -27,14 +15,7 @@ paper: paper@steps=300@hidden_sizes=256x256
 paper_input: classifier
 clip_max: 10.0
 delta: 0.5
-control:
-- Hopper-v5:noisy_expert
-- Hopper-v5:expert_random
-- Hopper-v5:worse
-- Hopper-v5:worse:1
-- HalfCheetah-v5:worse
-- Walker2d-v5:worse
-- Ant-v5:worse
+control: []
 control_estimators:
 - auto
 - paper
@@ -43,9 +24,11 @@ control_estimators:
 - mixture
 control_seeds:
 - 0
+- 1
+- 2
 quick: false
 report_only: false
-out: runs/robustness_quick
+out: recipes/robustness/results
 jobs: 1
 progress: false
 verbose: false
