@@ -25,8 +25,15 @@ from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit
 from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
-from lightning_iswbc.estimators.registry import ESTIMATORS, REGISTRY, make_estimator
+from lightning_iswbc.estimators.registry import REGISTRY, make_estimator
 from lightning_iswbc.functional.channel import fit_label_channel
+
+# "auto" builds the other estimators by name, so it is registered here, first, rather than in the registry.
+_others = dict(REGISTRY)
+REGISTRY.clear()
+REGISTRY.update({"auto": AutoEstimator, **_others})
+#: The estimators' names.
+ESTIMATORS = tuple(REGISTRY)
 
 __all__ = [
     "CONTINUOUS_DEFAULT",

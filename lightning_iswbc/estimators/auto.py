@@ -8,6 +8,7 @@ from torch import Tensor
 
 from lightning_iswbc.data import has_field
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator
+from lightning_iswbc.estimators.registry import make_estimator
 from lightning_iswbc.functional.weights import rank_auc
 
 __all__ = ["CONTINUOUS_DEFAULT", "DISCRETE_DEFAULT", "EPISODIC_DEFAULT", "AutoEstimator"]
@@ -70,8 +71,6 @@ class AutoEstimator(RatioEstimator):
         return EPISODIC_DEFAULT if has_field(ctx.union, "is_init") else CONTINUOUS_DEFAULT
 
     def fit(self, ctx: FitContext) -> Tensor:
-        from lightning_iswbc.estimators.registry import make_estimator
-
         spec = self.choose(ctx)
         if self.selected_ is None or getattr(self, "_spec", None) != spec:
             self.selected_, self._spec = make_estimator(spec), spec
@@ -79,8 +78,6 @@ class AutoEstimator(RatioEstimator):
         self.diagnostics = {**self.selected_.diagnostics, f"disc/selected/{self.selected_.name}": 1.0}
         if ctx.num_classes is not None:
             if self.input_ratio_ is None:
-                from lightning_iswbc.estimators.registry import make_estimator
-
                 self.input_ratio_ = make_estimator(INPUT_RATIO)
             log_m = self.input_ratio_.fit(ctx)
             is_e = ctx.union.is_expert.to(log_m.device)
@@ -100,8 +97,6 @@ class AutoEstimator(RatioEstimator):
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        from lightning_iswbc.estimators.registry import make_estimator
-
         super().load_state_dict(state)
         if "selected" in state:
             self._spec = state["selected"]

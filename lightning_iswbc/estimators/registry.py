@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from lightning_iswbc.estimators.auto import AutoEstimator
 from lightning_iswbc.estimators.base import RatioEstimator
 from lightning_iswbc.estimators.compose import EpisodePooled, ProductRatio
 from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscriminator
@@ -18,18 +17,16 @@ from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
 
-__all__ = ["ESTIMATORS", "REGISTRY", "make_estimator"]
+__all__ = ["REGISTRY", "make_estimator"]
 
-#: Name → class.
+#: Name → class (``"auto"``, which builds the others by name, is added by the package).
 REGISTRY: dict[str, type[RatioEstimator]] = {
-    "auto": AutoEstimator,
     "paper": PaperDiscriminator,
     "crossfit": CrossFitDiscriminator,
     "conditional": ConditionalRatio,
     "factorised": FactorisedClassifierRatio,
     "mixture": MixtureActionRatio,
 }
-ESTIMATORS = tuple(REGISTRY)
 #: Option words that are values, not numbers.
 _WORDS = ("auto", "forward", "weighted", "r2", "interpolates", "points", *EpisodePooled.STATISTICS)
 #: Options of the episode pooling, not of the estimator.
@@ -56,7 +53,7 @@ def _option(text: str) -> Any:
 
 
 def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
-    """An estimator by name (``ESTIMATORS``: auto, paper, crossfit, conditional, factorised,
+    """An estimator by name (``REGISTRY``: auto, paper, crossfit, conditional, factorised,
     mixture), with options ``@``-separated as a command line writes them, or as keyword arguments.
 
     An option given both ways with different values, an option the estimator does not have, or a
@@ -76,7 +73,7 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
         return ProductRatio(*(make_estimator(part, **kwargs) for part in name.split("*")))
     base, *opts = name.split("@")
     if base not in REGISTRY:
-        raise ValueError(f"unknown estimator {base!r}: choose one of {', '.join(ESTIMATORS)} (options as "
+        raise ValueError(f"unknown estimator {base!r}: choose one of {', '.join(REGISTRY)} (options as "
                          "'conditional@folds=3'), or pass an estimator object")  # fmt: skip
     cls = REGISTRY[base]
     own: dict[str, Any] = {}
