@@ -38,6 +38,8 @@ from sklearn.datasets import load_digits
 from sklearn.linear_model import LogisticRegression
 from torch import Tensor
 
+from recipes.digits.run import corrupt
+
 KINDS = ("symmetric", "pairflip", "concentrated", "instance", "ood", "covariate")
 #: The rate of each kind where a cell names none.
 DEFAULT_RATES = {"symmetric": 0.4, "pairflip": 0.45, "concentrated": 0.6, "ood": 0.3}
@@ -124,7 +126,7 @@ def make(spec: str, seed: int, *, weak_n: int = 40, fresh: float = 0.2, sharpnes
     noisy = ys.copy()
     clean = ys.copy()
     if kind in ("symmetric", "pairflip"):
-        noisy, flags = flip(ys, kind, float(rate or 0.0), rng)
+        noisy, flags = corrupt(ys, kind, float(rate or 0.0), rng)  # the digits recipe's, draw for draw
     elif kind == "concentrated":
         pair = rng.choice(10, size=2, replace=False)
         flags = np.zeros(len(ys), dtype=bool)
@@ -155,20 +157,6 @@ def make(spec: str, seed: int, *, weak_n: int = 40, fresh: float = 0.2, sharpnes
         test={"obs": t(x[test]), "action": t(y[test])},
         clean_action=t(clean),
     )
-
-
-def flip(labels: np.ndarray, kind: str, rate: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric or pair-flip noise on exactly ``round(rate * n)`` labels: (noisy labels, flags).
-    The digits recipe's ``corrupt``, draw for draw, so these cells hold its data."""
-    n = len(labels)
-    flags = np.zeros(n, dtype=bool)
-    flags[rng.choice(n, size=round(rate * n), replace=False)] = True
-    noisy = labels.copy()
-    if kind == "pairflip":
-        noisy[flags] = (labels[flags] + 1) % 10
-    else:  # a uniformly drawn *other* class
-        noisy[flags] = (labels[flags] + rng.integers(1, 10, size=flags.sum())) % 10
-    return noisy, flags
 
 
 def _pixels_labels() -> tuple[np.ndarray, np.ndarray]:
