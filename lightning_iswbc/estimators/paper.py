@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import weakref
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -96,6 +97,7 @@ class PaperDiscriminator(RatioEstimator):
         self.optimizer_: torch.optim.Optimizer | None = None
         self.num_steps = 0
         self.last_metrics: dict[str, Tensor] = {}
+        self._prepared_for: weakref.ref[FitContext] | None = None  # the context prepare last checked
 
     def check_schedule(self, schedule: str) -> None:
         if schedule == "joint" and self.batch_size is not None:
@@ -111,7 +113,10 @@ class PaperDiscriminator(RatioEstimator):
     # ----------------------------------------------------------------- the network
     def prepare(self, ctx: FitContext) -> None:
         """Build the discriminator for ``ctx``'s data (once), initialised from ``ctx.seed`` alone so
-        every DDP rank and every rerun starts from the same network."""
+        every DDP rank and every rerun starts from the same network. Each context is checked once:
+        the joint schedule calls this on every step with the same one."""
+        if self._prepared_for is not None and self._prepared_for() is ctx:
+            return
         if self.network_ is None:
             if self.network is not None:
                 self.network_ = copy.deepcopy(self.network)
@@ -126,6 +131,7 @@ class PaperDiscriminator(RatioEstimator):
             raise ValueError("this PaperDiscriminator was built for data of another shape (another input or target "
                              "embedding); give each fit its own estimator: estimator.clone()")  # fmt: skip
         self.network_.to(ctx.device)
+        self._prepared_for = weakref.ref(ctx)  # not keeping the context (and its union table) alive
 
     def logits(self, ctx: FitContext, batch: Mapping[str, Any]) -> Tensor:
         """Logits ``[B]`` of a union batch."""
