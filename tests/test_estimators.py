@@ -720,3 +720,23 @@ def test_auto_follows_the_input_ratio_under_covariate_shift(monkeypatch: pytest.
     assert r.diagnostics["disc/input_shift"] == 0.0
     alone = fit_weights(expert, supp, "factorised@steps=100@rounds=0", target_embedding="onehot")
     torch.testing.assert_close(r.weights, alone.weights)
+
+
+def test_auto_state_round_trip_keeps_the_next_fit_exact(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A refit after load_state_dict (a resumed refresh) gives the weights the uninterrupted estimator gives."""
+    import copy
+
+    import lightning_iswbc.estimators.auto as auto
+
+    monkeypatch.setattr(auto, "DISCRETE_DEFAULT", "factorised@steps=20@rounds=0@hidden_sizes=8")
+    monkeypatch.setattr(auto, "INPUT_RATIO", "crossfit@use_target=false@steps=300@hidden_sizes=32")
+    expert, supp, _ = covariate_shift_problem(n_e=100, n_s=400)
+    union = make_union(expert, supp)
+    a = AutoEstimator()
+    a.fit(FitContext(union, target_embedding="onehot"))
+    b = AutoEstimator()
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    again = FitContext(union, target_embedding="onehot", seed=1000)
+    wa = a.fit(again)
+    assert a.diagnostics["disc/input_shift"] == 1.0  # the input ratio is part of the weights
+    torch.testing.assert_close(b.fit(FitContext(union, target_embedding="onehot", seed=1000)), wa)

@@ -62,6 +62,7 @@ class AutoEstimator(RatioEstimator):
     def __init__(self) -> None:
         super().__init__()
         self.selected_: RatioEstimator | None = None
+        self._spec: str | None = None  # the option string selected_ was made from
         self.input_ratio_: RatioEstimator | None = None
 
     def choose(self, ctx: FitContext) -> str:
@@ -72,7 +73,7 @@ class AutoEstimator(RatioEstimator):
 
     def fit(self, ctx: FitContext) -> Tensor:
         spec = self.choose(ctx)
-        if self.selected_ is None or getattr(self, "_spec", None) != spec:
+        if self.selected_ is None or self._spec != spec:
             self.selected_, self._spec = make_estimator(spec), spec
         log_w = self.selected_.fit(ctx)
         self.diagnostics = {**self.selected_.diagnostics, f"disc/selected/{self.selected_.name}": 1.0}
@@ -94,6 +95,8 @@ class AutoEstimator(RatioEstimator):
         state = super().state_dict()
         if self.selected_ is not None:
             state |= {"selected": self._spec, "inner": self.selected_.state_dict()}
+        if self.input_ratio_ is not None:  # its fit count seeds its next fit: a resume needs it
+            state["input_ratio"] = self.input_ratio_.state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -102,3 +105,6 @@ class AutoEstimator(RatioEstimator):
             self._spec = state["selected"]
             self.selected_ = make_estimator(self._spec)
             self.selected_.load_state_dict(state["inner"])
+        if "input_ratio" in state:
+            self.input_ratio_ = make_estimator(INPUT_RATIO)
+            self.input_ratio_.load_state_dict(state["input_ratio"])
