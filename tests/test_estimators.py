@@ -351,6 +351,12 @@ def test_estimators_follow_the_parameter_conventions() -> None:
     assert est.get_params()["folds"] == 4
     with pytest.raises(ValueError, match="has no parameter 'nope'"):
         est.set_params(nope=1)
+    assert est.joint.folds == est.marginal.folds == 4  # type: ignore[attr-defined]  # the parts follow
+    with pytest.raises(ValueError, match="`marginal_power` should be in"):
+        est.set_params(marginal_power=2.0)  # checked as the constructor checks it
+    assert est.get_params()["marginal_power"] == 0.0
+    factorised = make_estimator("factorised@marginal_power=0.5").set_params(marginal={"steps": 7})
+    assert factorised._marginal_ratio.steps == 7  # type: ignore[attr-defined]
     pooled = make_estimator("mixture@pool_episodes=auto@steps=7")
     assert pooled.clone().inner.steps == 7  # type: ignore[attr-defined]
     product = make_estimator("conditional*mixture")
@@ -361,6 +367,9 @@ def test_estimators_follow_the_parameter_conventions() -> None:
     again = fit_weights(expert, supp, "paper@steps=0@hidden_sizes=8", target_embedding="onehot").estimator
     again.load_state_dict(fitted.state_dict())
     assert again.num_steps == 5 and again.steps == 0  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="hidden_sizes shape the discriminator, which is built already"):
+        again.set_params(hidden_sizes=(4,))
+    again.set_params(steps=3)  # what is read at the next fit can change
     for a, b in zip(again.network_.parameters(), fitted.network_.parameters()):  # type: ignore[attr-defined]
         assert torch.equal(a, b)
 

@@ -281,15 +281,28 @@ class RatioEstimator:
         """The constructor's arguments, as stored: ``type(est)(**est.get_params())`` is an unfitted copy."""
         return {p: getattr(self, p) for p in self.param_names()}
 
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> RatioEstimator:
+        """An unfitted estimator from :meth:`get_params`' dict."""
+        return cls(**params)
+
     def set_params(self, **params: Any) -> RatioEstimator:
-        """Set constructor arguments by name (unknown names raise with the valid ones listed); returns self."""
+        """Set constructor arguments by name; returns self. Unknown names raise with the valid ones
+        listed, and the values are checked as the constructor checks them. Parts built from the
+        parameters (a composed estimator's inner ones) are rebuilt, their learned state kept."""
         valid = self.param_names()
         for k in params:
             if k not in valid:
                 raise ValueError(f"{type(self).__name__} has no parameter {k!r}; its parameters are {valid}")
-        for k, v in params.items():
-            setattr(self, k, v)
+        fresh = self.from_params({**self.get_params(), **params})  # the constructor's checks
+        for k in params:
+            setattr(self, k, getattr(fresh, k))
+        self._adopt_parts(fresh)
         return self
+
+    def _adopt_parts(self, fresh: RatioEstimator) -> None:
+        """Take ``fresh``'s parts built from the parameters, keeping this estimator's learned state in
+        them (default: no parts)."""
 
     def clone(self) -> RatioEstimator:
         """An unfitted estimator with the same parameters."""

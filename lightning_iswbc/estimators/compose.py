@@ -39,6 +39,10 @@ class ProductRatio(RatioEstimator):
     def get_params(self) -> dict[str, Any]:
         return {"parts": self.parts}
 
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> ProductRatio:
+        return cls(*params["parts"])
+
     def clone(self) -> ProductRatio:
         return ProductRatio(*(q.clone() for q in self.parts))
 

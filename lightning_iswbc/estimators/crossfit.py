@@ -247,6 +247,13 @@ class ConditionalRatio(RatioEstimator):
         self.joint = CrossFitDiscriminator(use_target=True, **kwargs)
         self.marginal = CrossFitDiscriminator(use_target=False, **kwargs)
 
+    def _adopt_parts(self, fresh: RatioEstimator) -> None:
+        assert isinstance(fresh, ConditionalRatio)
+        for part in ("joint", "marginal"):
+            rebuilt = getattr(fresh, part)
+            rebuilt.load_state_dict(getattr(self, part).state_dict())
+            setattr(self, part, rebuilt)
+
     def _fit_residual(self, ctx: FitContext) -> Tensor:
         """One fit of two nets per fold: ``m(x)`` trained as the marginal discriminator and ``c(x, y)``
         trained so that ``stopgrad(m(x)) + c(x, y)`` is the joint one; ``c`` is the log-ratio."""

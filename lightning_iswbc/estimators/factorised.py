@@ -113,6 +113,11 @@ class FactorisedClassifierRatio(RatioEstimator):
         self.round_logloss: list[float] = []
         self.refined: list[str] = []  # each refinement round's kind ("weighted" or "forward")
 
+    def _adopt_parts(self, fresh: RatioEstimator) -> None:
+        assert isinstance(fresh, FactorisedClassifierRatio)
+        fresh._marginal_ratio.load_state_dict(self._marginal_ratio.state_dict())
+        self._marginal_ratio = fresh._marginal_ratio
+
     def _fit_heads(self, ctx: FitContext, ens: FoldEnsemble, weights: Sequence[Tensor], steps: int,
                    log_channel: Tensor | None = None) -> None:  # fmt: skip
         """Cross-entropy steps on draws ∝ ``weights``; with ``log_channel`` (``log T``), the union's

@@ -99,6 +99,14 @@ class PaperDiscriminator(RatioEstimator):
         self.last_metrics: dict[str, Tensor] = {}
         self._prepared_for: weakref.ref[FitContext] | None = None  # the context prepare last checked
 
+    def set_params(self, **params: Any) -> PaperDiscriminator:
+        built = {"hidden_sizes", "network", "optimizer_class", "optimizer_kwargs"} & set(params)
+        if self.network_ is not None and built:
+            raise ValueError(f"{', '.join(sorted(built))} shape the discriminator, which is built already: "
+                             "set them on estimator.clone() instead")  # fmt: skip
+        super().set_params(**params)
+        return self
+
     def check_schedule(self, schedule: str) -> None:
         if schedule == "joint" and self.batch_size is not None:
             raise ValueError("PaperDiscriminator(batch_size=...) sets the batches of a fit before training; the joint "
