@@ -45,7 +45,7 @@ class DWBCCallback(WeightingCallback):
     def __init__(self, expert: Dataset[Any] | Mapping[str, Tensor], union: UnionDataset, rule: DWBC | None = None,
                  **kwargs: Any) -> None:  # fmt: skip
         for key in ("sampler", "inference_batch_size"):
-            if kwargs.get(key) is not None and key in kwargs:
+            if kwargs.get(key) is not None:
                 raise ValueError(f"DWBCCallback does not read `{key}`: DWBC weights each batch by the learner's own "
                                  "log-likelihood and keeps no weight per union sample; drop it")  # fmt: skip
         super().__init__(expert, union, **kwargs)
