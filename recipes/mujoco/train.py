@@ -302,16 +302,20 @@ def run_name(cfg: Config) -> str:
     return f"{cfg.env}_{cfg.setting}_{cfg.method}_s{cfg.seed}"
 
 
-def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str | Path = "") -> dict[str, Any]:
+def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str | Path = "",
+        data: OfflineData | None = None) -> dict[str, Any]:  # fmt: skip
     """Train and evaluate one configuration; returns the result row plus curves and weights.
 
     ``logger`` (``csv``, ``tensorboard``, ``wandb``, ``none``) receives the callbacks' metrics, the
     policy's ``train/nll``, every ``eval/return`` and, at the end, the final scores and the weight
-    histogram, under ``log_dir/mujoco/<run_name>``."""
+    histogram, under ``log_dir/mujoco/<run_name>``. ``data``: train on these tensors instead of
+    the ones ``cfg``'s data fields name (the robustness suite's own corruptions); the normalised
+    score's anchors are still ``cfg``'s (by default our expert's and the random policy's returns)."""
     torch.set_num_threads(cfg.threads)
     cfg = resolve(cfg)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    data = load_data(cfg)
+    if data is None:
+        data = load_data(cfg)
     expert_return, random_return = anchors(cfg, data)  # before training: a missing anchor costs nothing
     module, loader, callbacks = build(cfg, data)
     evaluator = EvalCallback(cfg.env, cfg.eval_every, cfg.eval_episodes)

@@ -41,6 +41,8 @@ class ControlData:
         worse_return: ``worse``: the weaker policy's mean return over its recorded episodes (NaN otherwise).
         expert_return: the committed expert's measured mean return.
         worse_sigma: ``worse``: the perturbation size of the weaker policy (NaN otherwise).
+        offline: the same data as the MuJoCo recipe trains on (with the state statistics), for the
+            suite's trained control cells.
     """
 
     trusted: dict[str, Tensor]
@@ -49,6 +51,7 @@ class ControlData:
     worse_return: float = float("nan")
     expert_return: float = float("nan")
     worse_sigma: float = float("nan")
+    offline: Any = None
 
 
 def parse(spec: str) -> tuple[str, str, int]:
@@ -108,7 +111,7 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
         from recipes.mujoco.train import Config, load_data
 
         d = load_data(Config(env=env, setting=setting, seed=seed, subsample=every))
-        return ControlData(d.expert, d.supplementary, d.is_corrupted, expert_return=expert.mean_return)
+        return ControlData(d.expert, d.supplementary, d.is_corrupted, expert_return=expert.mean_return, offline=d)
     from recipes.mujoco.data import collect, load_minari, make_own, returns
 
     eid, _ = ensure_minari(env)
@@ -121,4 +124,5 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
         row += len(t["reward"])
     corrupted = np.concatenate([np.full(len(t["reward"]), i >= 10) for i, t in enumerate(supp)])
     d = make_own(source[:1], supp, corrupted, subsample=every)
-    return ControlData(d.expert, d.supplementary, d.is_corrupted, float(returns(weak).mean()), expert.mean_return, sigma)
+    return ControlData(d.expert, d.supplementary, d.is_corrupted, float(returns(weak).mean()), expert.mean_return, sigma,
+                       offline=d)

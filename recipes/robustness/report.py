@@ -84,11 +84,16 @@ def _shown(p: Paired | None) -> str:
     return "–" if p is None else p.format(1, 2.0)
 
 
+def points(row: dict[str, Any]) -> float:
+    """A trained row's score in points: test accuracy (%) for digits cells, normalised return (%) for control cells."""
+    return 100 * float(row["accuracy"] if "accuracy" in row and row["accuracy"] not in (None, "") else row["score"])
+
+
 def paired_rows(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> list[dict[str, Any]]:
-    """Per trained cell: the default's paired difference (same seeds, accuracy points) to the best
-    other non-oracle method and to the better of BC and NBCU, each with the method it was taken to."""
+    """Per trained cell: the default's paired difference (same seeds, points of :func:`points`) to
+    the best other non-oracle method and to the better of BC and NBCU, each with the method it was taken to."""
     out = []
-    groups = group([{**r, "acc": 100 * float(r["accuracy"])} for r in rows], ("cell",))
+    groups = group([{**r, "acc": points(r)} for r in rows], ("cell",))
     for cell in cells:
         sel = groups.get((cell,), [])
         methods = {r["method"] for r in sel}
@@ -106,8 +111,9 @@ def paired_rows(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> list[di
     return out
 
 
-def digits_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: Sequence[str]) -> str:
-    """Test accuracy (%) per cell and method, mean ± SE over seeds, weight quality beside."""
+def digits_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: Sequence[str],
+                 score: str = "accuracy (%)", columns: Sequence[tuple[str, str]] = WEIGHT_COLUMNS) -> str:  # fmt: skip
+    """The score (:func:`points`) per cell and method, mean ± SE over seeds, weight quality beside."""
     groups = group(rows, ("cell", "method"))
     body = []
     for cell in cells:
@@ -116,9 +122,9 @@ def digits_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: 
             if not sel:
                 continue
             weights = [_mean_se([float(r[k]) for r in sel if r.get(k) not in (None, "")], digits=2)
-                       if m in ("iswbc", "iswbc_paper") else "" for _, k in WEIGHT_COLUMNS]  # fmt: skip
-            body.append([cell, m, len(sel), _mean_se([float(r["accuracy"]) for r in sel], 100), *weights])
-    return markdown(["cell", "method", "seeds", "accuracy (%)", *(h for h, _ in WEIGHT_COLUMNS)], body)
+                       if any(r.get(k) not in (None, "") for r in sel) else "" for _, k in columns]  # fmt: skip
+            body.append([cell, m, len(sel), _mean_se([points(r) for r in sel]), *weights])
+    return markdown(["cell", "method", "seeds", score, *(h for h, _ in columns)], body)
 
 
 def paired_table(pairs: Sequence[dict[str, Any]]) -> tuple[str, list[str]]:

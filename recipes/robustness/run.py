@@ -47,6 +47,8 @@ from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
+#: Learners of the trained control cells: the MuJoCo recipe's methods.
+CONTROL_METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle", "demodice", "dwbc")
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
               "covariate@100", "symmetric:0.4@10", "symmetric:0.4@1000", "instance@10", "instance@1000")  # fmt: skip
 FULL_CONTROL = tuple(f"{env}:{s}" for env in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5")
@@ -77,6 +79,14 @@ class Config:
         control: weight-only MuJoCo cells, ``ENV:SETTING[:SUBSAMPLE]`` (``recipes/robustness/control.py``).
         control_estimators: estimators of the weight-only cells, as ``fit_weights`` reads them.
         control_seeds: seeds of the weight-only cells.
+        control_trained: trained MuJoCo cells (the same ``ENV:SETTING[:SUBSAMPLE]`` data): each method
+            of ``control_methods`` trains the MuJoCo recipe's policy for ``control_steps`` steps and is
+            scored by its normalised return (10 evaluation episodes every 1 500 steps, the mean of
+            the last 3 evaluations; 0% the random policy, 100% the committed expert).
+        control_methods: learners of the trained control cells, a subset of the MuJoCo recipe's
+            bc, nbcu, iswbc, iswbc_paper, oracle, demodice, dwbc (``iswbc`` with ``default``).
+        control_steps: policy gradient steps of the trained control cells.
+        control_trained_seeds: seeds of the trained control cells.
     """
 
     cells: list[str] = field(default_factory=lambda: list(FULL_CELLS))
@@ -94,12 +104,16 @@ class Config:
     control: list[str] = field(default_factory=lambda: list(FULL_CONTROL))
     control_estimators: list[str] = field(default_factory=lambda: ["auto", "paper", "crossfit", "conditional", "mixture"])
     control_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    control_trained: list[str] = field(default_factory=lambda: ["Hopper-v5:worse", "Walker2d-v5:worse"])
+    control_methods: list[str] = field(default_factory=lambda: list(CONTROL_METHODS))
+    control_steps: int = 6000
+    control_trained_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
 
 
 #: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
 QUICK = {"cells": ["instance@100", "concentrated:0.6@100", "ood:0.3@100", "covariate@100"], "seeds": [0, 1],
          "control": ["Hopper-v5:noisy_expert", "Hopper-v5:worse"], "control_estimators": ["auto", "paper", "crossfit"],
-         "control_seeds": [0]}  # fmt: skip
+         "control_seeds": [0], "control_trained": []}  # fmt: skip
 
 
 @dataclass
@@ -173,6 +187,30 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
     return row
 
 
+def run_control(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any]:
+    """One (control cell, method, seed) trained by the MuJoCo recipe: the normalised return and, for
+    the weighting methods, their weights' quality."""
+    from recipes.mujoco.train import Config as MujocoConfig
+    from recipes.mujoco.train import run
+
+    d = control_data.load(cell, seed)
+    env = control_data.parse(cell)[0]
+    mcfg = MujocoConfig(env=env, method=method, seed=seed, steps=cfg.control_steps, eval_every=1500,
+                        estimator=cfg.default if method == "iswbc" else "")  # fmt: skip
+    res = run(mcfg, data=d.offline)
+    row: dict[str, Any] = {"suite": "control", "cell": cell, "method": method, "seed": seed,
+                           "score": float(res["normalized_score"]), "return": float(res["return"]),
+                           "noise_rate": float(d.is_corrupted.float().mean()),
+                           "wall_s": round(float(res["wall_s"]), 2)}  # fmt: skip
+    if "weights" in res:
+        w = res["weights"]
+        n_e, n_c = len(w["expert"]), len(w["clean"])
+        flat = torch.tensor([*w["expert"], *w["clean"], *w["corrupted"]])
+        is_trusted = torch.arange(len(flat)) < n_e
+        row |= report.weight_quality(flat, is_trusted, torch.arange(len(flat) - n_e) >= n_c)
+    return row
+
+
 def run_weights(cell: str, estimator: str, seed: int) -> dict[str, Any]:
     """One (control cell, estimator, seed): the quality of ``fit_weights``' weights, and the fit's seconds."""
     d = control_data.load(cell, seed)
@@ -188,7 +226,7 @@ def run_weights(cell: str, estimator: str, seed: int) -> dict[str, Any]:
 def _run(kind: str, *args: Any) -> dict[str, Any]:
     """The grid's one run function (module level, so ``--jobs`` can spawn it)."""
     torch.set_num_threads(1)
-    return run_trained(*args) if kind == "trained" else run_weights(*args)
+    return {"trained": run_trained, "control": run_control, "weights": run_weights}[kind](*args)
 
 
 def slug(text: str) -> str:
@@ -208,6 +246,12 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
                 post = {"clip_max": cfg.clip_max, "delta": cfg.delta} if est else {}
                 cells.append(Cell(f"{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("trained", c, m, seed, cfg),
                                   {"cell": c, "method": m, "seed": seed, **learner, **est, **post}))  # fmt: skip
+    for c in cfg.control_trained:
+        for seed in cfg.control_trained_seeds:
+            for m in cfg.control_methods:
+                est = {"estimator": cfg.default} if m == "iswbc" else {}
+                cells.append(Cell(f"c_{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("control", c, m, seed, cfg),
+                                  {"cell": c, "method": m, "seed": seed, "steps": cfg.control_steps, **est}))  # fmt: skip
     for c in cfg.control:
         for seed in cfg.control_seeds:
             for e in cfg.control_estimators:
@@ -220,17 +264,25 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
 def write_report(rows: list[dict[str, Any]], out: Path, header: str) -> str:
     """``results.csv``, ``results.md`` and ``paired.png`` in ``out`` from the rows; returns the Markdown."""
     trained = [r for r in rows if r.get("suite") == "trained"]
+    control = [r for r in rows if r.get("suite") == "control"]
     weights = [r for r in rows if r.get("suite") == "weights"]
     cells = list(dict.fromkeys(r["cell"] for r in trained))
+    control_cells = list(dict.fromkeys(r["cell"] for r in control))
     methods = [m for m in METHODS if any(r["method"] == m for r in trained)]
-    pairs = report.paired_rows(trained, cells)
+    pairs = report.paired_rows(trained + control, cells + control_cells)
     paired_md, reading = report.paired_table(pairs)
     parts = [header]
     if trained:
         parts += ["## Trained cells: test accuracy (%), mean ± SE over seeds; the ISW-BC methods' weights beside",
-                  report.digits_table(trained, cells, methods),
-                  "## The default (`iswbc`) paired with the others (same seeds; ± SE, `*` beyond 2 SE)", paired_md,
-                  "\n".join(f"- {line}" for line in reading)]  # fmt: skip
+                  report.digits_table(trained, cells, methods)]  # fmt: skip
+    if control:
+        c_methods = [m for m in CONTROL_METHODS if any(r["method"] == m for r in control)]
+        parts += ["## Trained control cells (MuJoCo): normalised return (%), mean ± SE over seeds; weights beside",
+                  report.digits_table(control, control_cells, c_methods, "normalised return (%)",
+                                      report.WEIGHT_COLUMNS[:6])]  # fmt: skip
+    if pairs:
+        parts += ["## The default (`iswbc`) paired with the others (same seeds; points of accuracy or normalised "
+                  "return, ± SE, `*` beyond 2 SE)", paired_md, "\n".join(f"- {line}" for line in reading)]  # fmt: skip
     if weights:
         controls = list(dict.fromkeys(r["cell"] for r in weights))
         estimators = list(dict.fromkeys(r["estimator"] for r in weights))
@@ -259,8 +311,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     try:
         for c in cfg.cells:
             corruptions.parse(c)
-        for c in cfg.control:
+        for c in [*cfg.control, *cfg.control_trained]:
             control_data.parse(c)
+        for m in cfg.control_methods:
+            if m not in CONTROL_METHODS:
+                raise ValueError(f"unknown control method {m!r}; choose from {', '.join(CONTROL_METHODS)}")
     except ValueError as err:
         cli.error(str(err))
     out = Path(opts.out)
@@ -275,7 +330,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             rows, _ = run_grid(grid(cfg, out), _run, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
                                line=_line)  # fmt: skip
     steps = sorted({int(r["settings"]["steps"]) for r in rows if r.get("suite") == "trained"})
-    order = {c: i for i, c in enumerate([*cfg.cells, *cfg.control, *METHODS, *cfg.control_estimators])}
+    order = {c: i for i, c in enumerate([*cfg.cells, *cfg.control_trained, *cfg.control, *CONTROL_METHODS,
+                                         *cfg.control_estimators])}  # fmt: skip
 
     def place(r: dict[str, Any]) -> tuple:  # the grid's order, for run files read back by name too
         return (order.get(r["cell"], len(order)), r["cell"], r["seed"], order.get(r.get("method", r.get("estimator")), 0))
@@ -291,6 +347,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 def _line(row: dict[str, Any]) -> str:
     if row.get("suite") == "trained":
         return f"accuracy {100 * float(row['accuracy']):.1f}%"
+    if row.get("suite") == "control":
+        return f"normalised return {100 * float(row['score']):.0f}%"
     return f"ESS {row['ess']:.2f}, mass on corrupted {row['mass_corrupted']:.2f}, AUC {row['auc_clean_vs_corrupted']:.2f}"
 
 

@@ -166,7 +166,7 @@ def test_suite_runs_tiny_writes_its_table_and_the_report_regenerates_from_run_fi
     root = Path(__file__).parents[2]
     out = tmp_path / "suite"
     cmd = [sys.executable, "-m", "recipes.robustness", "--cells", "instance@100,covariate@100", "--seeds", "0,1",
-           "--methods", "bc,nbcu,iswbc", "--steps", "5", "--control", "",
+           "--methods", "bc,nbcu,iswbc", "--steps", "5", "--control", "", "--control-trained", "",
            "--default", "factorised@steps=5@refine_steps=5@rounds=1@folds=2@hidden_sizes=16", "--out", str(out)]  # fmt: skip
     proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(root)}, capture_output=True, text=True, timeout=300,
                           cwd=root)  # fmt: skip
@@ -210,3 +210,32 @@ def test_control_cells_parse_and_the_weaker_policy_is_a_fixed_perturbation_of_th
     assert np.array_equal(a.weight, b.weight) and not np.array_equal(a.weight, c.weight)
     delta = a.weight - expert.weight
     assert np.abs(delta).mean() == pytest.approx(0.3 * np.abs(expert.weight).mean() * np.sqrt(2 / np.pi), rel=0.3)
+
+
+def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_data(monkeypatch, tmp_path) -> None:  # noqa: ANN001
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("mujoco")
+    from recipes.mujoco.data import collect, make_own
+    from recipes.robustness import control, run
+
+    rng = np.random.default_rng(0)
+    trajs = collect("Hopper-v5", lambda obs: rng.uniform(-1, 1, 3).astype(np.float32), 6, seed=0, max_steps=40)
+    offset, supp = 0, []
+    for t in trajs[1:]:
+        supp.append({**t, "row": np.arange(offset, offset + len(t["reward"]))})
+        offset += len(t["reward"])
+    flags = np.concatenate([np.full(len(t["reward"]), i >= 3) for i, t in enumerate(supp)])
+    d = make_own(trajs[:1], supp, flags)
+    monkeypatch.setattr(control, "load", lambda cell, seed: control.ControlData(d.expert, d.supplementary,
+                                                                               d.is_corrupted, offline=d))  # fmt: skip
+    cfg = run.Config(control_steps=20, default="paper@steps=5")
+    rows = [run.run_control("Hopper-v5:worse", m, 0, cfg) for m in ("nbcu", "iswbc")]
+    for row, m in zip(rows, ("nbcu", "iswbc")):
+        assert row["suite"] == "control" and row["method"] == m and np.isfinite(row["score"])
+        assert row["noise_rate"] == pytest.approx(float(flags.mean()))
+    assert 0 <= rows[1]["mass_corrupted"] <= 1 and rows[1]["corrupted_share"] == pytest.approx(float(flags.mean()))
+    # two seeds of each into the report: the control table and the paired line for its cell
+    two = [{**r, "seed": s, "score": r["score"] + 0.1 * s} for r in rows for s in (0, 1)]
+    md = run.write_report(two, tmp_path, "# t")
+    assert "## Trained control cells" in md and "| Hopper-v5:worse | iswbc | 2 |" in md
+    assert "| Hopper-v5:worse |" in md.split("## The default")[1] and (tmp_path / "paired.png").exists()
