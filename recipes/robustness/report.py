@@ -127,6 +127,23 @@ def digits_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: 
     return markdown(["cell", "method", "seeds", score, *(h for h, _ in columns)], body)
 
 
+def wide_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: Sequence[str]) -> str:
+    """One line per cell: every method's score (:func:`points`), mean ± SE over seeds; bold the best
+    non-oracle mean."""
+    groups = group(rows, ("cell", "method"))
+    body = []
+    for cell in cells:
+        means = {m: statistics.fmean(points(r) for r in groups[(cell, m)]) for m in methods if (cell, m) in groups}
+        best = max((m for m in means if m != ORACLE), key=lambda m: means[m], default=None)
+        line: list[Any] = [cell]
+        for m in methods:
+            sel = groups.get((cell, m))
+            text = _mean_se([points(r) for r in sel]) if sel else "–"
+            line.append(f"**{text}**" if m == best else text)
+        body.append(line)
+    return markdown(["cell", *methods], body)
+
+
 def paired_table(pairs: Sequence[dict[str, Any]]) -> tuple[str, list[str]]:
     """The default's paired differences per cell, and the reading lines (worst cells, counts)."""
     body = [[p["cell"], f"{_shown(p.get('best'))} (vs {p.get('best_vs', '–')})",

@@ -273,11 +273,15 @@ def write_report(rows: list[dict[str, Any]], out: Path, header: str) -> str:
     paired_md, reading = report.paired_table(pairs)
     parts = [header]
     if trained:
-        parts += ["## Trained cells: test accuracy (%), mean ± SE over seeds; the ISW-BC methods' weights beside",
+        parts += ["## Trained cells: test accuracy (%), mean ± SE over seeds (bold: the best non-oracle method)",
+                  report.wide_table(trained, cells, methods),
+                  "## Trained cells: the ISW-BC methods' weights beside",
                   report.digits_table(trained, cells, methods)]  # fmt: skip
     if control:
         c_methods = [m for m in CONTROL_METHODS if any(r["method"] == m for r in control)]
-        parts += ["## Trained control cells (MuJoCo): normalised return (%), mean ± SE over seeds; weights beside",
+        parts += ["## Trained control cells (MuJoCo): normalised return (%), mean ± SE over seeds (bold: the best "
+                  "non-oracle method)", report.wide_table(control, control_cells, c_methods),
+                  "## Trained control cells: the weighting methods' weights beside",
                   report.digits_table(control, control_cells, c_methods, "normalised return (%)",
                                       report.WEIGHT_COLUMNS[:6])]  # fmt: skip
     if pairs:
@@ -330,6 +334,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             rows, _ = run_grid(grid(cfg, out), _run, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
                                line=_line)  # fmt: skip
     steps = sorted({int(r["settings"]["steps"]) for r in rows if r.get("suite") == "trained"})
+    c_steps = sorted({int(r["settings"]["steps"]) for r in rows if r.get("suite") == "control"})
     order = {c: i for i, c in enumerate([*cfg.cells, *cfg.control_trained, *cfg.control, *CONTROL_METHODS,
                                          *cfg.control_estimators])}  # fmt: skip
 
@@ -338,7 +343,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
     rows = sorted(({k: v for k, v in r.items() if k != "settings"} for r in rows), key=place)
     header = (f"# Robustness suite\n\nTrained cells: the digits recipe's learner, {', '.join(map(str, steps)) or '–'} "
-              f"steps; weight-only cells: `fit_weights`, raw ratios. {len(rows)} runs.")  # fmt: skip
+              f"steps; trained control cells: the MuJoCo recipe's policy, {', '.join(map(str, c_steps)) or '–'} steps; "
+              f"weight-only cells: `fit_weights`, raw ratios. {len(rows)} runs.")  # fmt: skip
     md = write_report(rows, out, header)
     print("\n" + md + f"\n\nwritten: {out / 'results.csv'}, {out / 'results.md'}, {out / 'paired.png'}")
     return rows
