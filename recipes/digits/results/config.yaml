@@ -37,8 +37,8 @@ clip_max: 10.0
 disc_input: classifier
 refresh_every: 10
 resample: false
-out: runs/digits_10seeds
+out: recipes/digits/results
 jobs: 1
-progress: true
+progress: false
 verbose: false
 logger: csv
