@@ -175,6 +175,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
     """One (method, setting, seed): its row; with ``suspects`` (ISW-BC) also ``weights_<setting>.csv``
     and ``suspects_<setting>.png`` in ``out``."""
     check_method(method, METHODS)
+    torch.set_num_threads(1)  # here too: a --jobs worker is a fresh process, and the thread count changes the numbers
     if cfg.disc_input not in ("pixels", "classifier"):
         raise ValueError(f"`disc_input` should be 'pixels' or 'classifier', got {cfg.disc_input!r}")
     data = make_data(kind, rate, seed, cfg)
