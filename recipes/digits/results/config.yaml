@@ -38,7 +38,7 @@ disc_input: classifier
 refresh_every: 10
 resample: false
 out: recipes/digits/results
-jobs: 1
+jobs: 2
 progress: false
 verbose: false
 logger: csv
