@@ -175,7 +175,9 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
     """One (method, setting, seed): its row; with ``suspects`` (ISW-BC) also ``weights_<setting>.csv``
     and ``suspects_<setting>.png`` in ``out``."""
     check_method(method, METHODS)
-    torch.set_num_threads(1)  # here too: a --jobs worker is a fresh process, and the thread count changes the numbers
+    # MLP-sized work: one thread is fastest on a small machine. Set in each run, since a --jobs worker
+    # is a fresh process and the thread count changes the numbers.
+    torch.set_num_threads(1)
     if cfg.disc_input not in ("pixels", "classifier"):
         raise ValueError(f"`disc_input` should be 'pixels' or 'classifier', got {cfg.disc_input!r}")
     data = make_data(kind, rate, seed, cfg)
@@ -271,7 +273,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
             settings.append((kind, float(rate)))
         except ValueError:
             cli.error(f"a setting should look like symmetric:0.4, got {s!r}")
-    torch.set_num_threads(1)  # MLP-sized work: one thread is fastest on a small machine
     out = Path(opts.out)
     cli.save(out / "config.yaml", args)
     same = {k: v for k, v in asdict(cfg).items() if k not in ("settings", "methods", "seeds")}

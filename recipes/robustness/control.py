@@ -20,10 +20,13 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from torch import Tensor
+
+if TYPE_CHECKING:  # the MuJoCo recipe needs gymnasium: imported where a cell is loaded
+    from recipes.mujoco.data import OfflineData
 
 SETTINGS = ("noisy_expert", "expert_random", "worse")
 #: The perturbation sizes :func:`medium` tries, largest first (the MLP experts need smaller ones).
@@ -32,26 +35,34 @@ SIGMAS = (0.6, 0.3, 0.15, 0.08, 0.04)
 
 @dataclass(frozen=True)
 class ControlData:
-    """One weight-only cell's data (states normalised with the supplementary statistics).
+    """One control cell's data (states normalised with the supplementary statistics).
 
     Attributes:
-        trusted, supplementary: ``obs``, ``action`` (float32, actions in [-1, 1]), ``is_init`` and the rest
-            of the MuJoCo recipe's keys.
-        is_corrupted: bool per supplementary transition.
+        offline: the data as the MuJoCo recipe trains on them (with the state statistics);
+            :attr:`trusted`, :attr:`supplementary` and :attr:`is_corrupted` are its ``expert``,
+            ``supplementary`` (``obs``, ``action`` float32 in [-1, 1], ``is_init`` and the rest of the
+            recipe's keys) and ``is_corrupted`` (bool per supplementary transition).
         worse_return: ``worse``: the weaker policy's mean return over its recorded episodes (NaN otherwise).
         expert_return: the committed expert's measured mean return.
         worse_sigma: ``worse``: the perturbation size of the weaker policy (NaN otherwise).
-        offline: the same data as the MuJoCo recipe trains on (with the state statistics), for the
-            suite's trained control cells.
     """
 
-    trusted: dict[str, Tensor]
-    supplementary: dict[str, Tensor]
-    is_corrupted: Tensor
+    offline: OfflineData
     worse_return: float = float("nan")
     expert_return: float = float("nan")
     worse_sigma: float = float("nan")
-    offline: Any = None
+
+    @property
+    def trusted(self) -> dict[str, Tensor]:
+        return self.offline.expert
+
+    @property
+    def supplementary(self) -> dict[str, Tensor]:
+        return self.offline.supplementary
+
+    @property
+    def is_corrupted(self) -> Tensor:
+        return self.offline.is_corrupted
 
 
 def parse(spec: str) -> tuple[str, str, int]:
@@ -111,7 +122,7 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
         from recipes.mujoco.train import Config, load_data
 
         d = load_data(Config(env=env, setting=setting, seed=seed, subsample=every))
-        return ControlData(d.expert, d.supplementary, d.is_corrupted, expert_return=expert.mean_return, offline=d)
+        return ControlData(d, expert_return=expert.mean_return)
     from recipes.mujoco.data import collect, load_minari, make_own, returns
 
     eid, _ = ensure_minari(env)
@@ -124,5 +135,4 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
         row += len(t["reward"])
     corrupted = np.concatenate([np.full(len(t["reward"]), i >= 10) for i, t in enumerate(supp)])
     d = make_own(source[:1], supp, corrupted, subsample=every)
-    return ControlData(d.expert, d.supplementary, d.is_corrupted, float(returns(weak).mean()), expert.mean_return, sigma,
-                       offline=d)
+    return ControlData(d, float(returns(weak).mean()), expert.mean_return, sigma)

@@ -86,7 +86,7 @@ def _shown(p: Paired | None) -> str:
 
 def points(row: dict[str, Any]) -> float:
     """A trained row's score in points: test accuracy (%) for digits cells, normalised return (%) for control cells."""
-    return 100 * float(row["accuracy"] if "accuracy" in row and row["accuracy"] not in (None, "") else row["score"])
+    return 100 * float(row["accuracy"] if row.get("accuracy") not in (None, "") else row["score"])
 
 
 def paired_rows(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> list[dict[str, Any]]:
@@ -111,7 +111,7 @@ def paired_rows(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> list[di
     return out
 
 
-def digits_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: Sequence[str],
+def method_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], methods: Sequence[str],
                  score: str = "accuracy (%)", columns: Sequence[tuple[str, str]] = WEIGHT_COLUMNS) -> str:  # fmt: skip
     """The score (:func:`points`) per cell and method, mean ± SE over seeds, weight quality beside."""
     groups = group(rows, ("cell", "method"))

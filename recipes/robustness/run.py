@@ -40,6 +40,8 @@ from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, WeightPost
 from lightning_iswbc.estimators import make_estimator
 from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, load_runs, run_grid
+from recipes.common.methods import METHODS as ALL_METHODS
+from recipes.common.methods import check_method
 from recipes.common.progress import quiet_lightning
 from recipes.common.results import write_csv, write_markdown
 from recipes.digits.run import Classifier
@@ -47,8 +49,8 @@ from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
-#: Learners of the trained control cells: the MuJoCo recipe's methods.
-CONTROL_METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle", "demodice", "dwbc")
+#: Learners of the trained control cells: every method of the recipes' one factory.
+CONTROL_METHODS = ALL_METHODS
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
               "covariate@100", "symmetric:0.4@10", "symmetric:0.4@1000", "instance@10", "instance@1000")  # fmt: skip
 FULL_CONTROL = tuple(f"{env}:{s}" for env in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5")
@@ -276,13 +278,13 @@ def write_report(rows: list[dict[str, Any]], out: Path, header: str) -> str:
         parts += ["## Trained cells: test accuracy (%), mean ± SE over seeds (bold: the best non-oracle method)",
                   report.wide_table(trained, cells, methods),
                   "## Trained cells: the ISW-BC methods' weights beside",
-                  report.digits_table(trained, cells, methods)]  # fmt: skip
+                  report.method_table(trained, cells, methods)]  # fmt: skip
     if control:
         c_methods = [m for m in CONTROL_METHODS if any(r["method"] == m for r in control)]
         parts += ["## Trained control cells (MuJoCo): normalised return (%), mean ± SE over seeds (bold: the best "
                   "non-oracle method)", report.wide_table(control, control_cells, c_methods),
                   "## Trained control cells: the weighting methods' weights beside",
-                  report.digits_table(control, control_cells, c_methods, "normalised return (%)",
+                  report.method_table(control, control_cells, c_methods, "normalised return (%)",
                                       report.WEIGHT_COLUMNS[:6])]  # fmt: skip
     if pairs:
         parts += ["## The default (`iswbc`) paired with the others (same seeds; points of accuracy or normalised "
@@ -318,8 +320,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         for c in [*cfg.control, *cfg.control_trained]:
             control_data.parse(c)
         for m in cfg.control_methods:
-            if m not in CONTROL_METHODS:
-                raise ValueError(f"unknown control method {m!r}; choose from {', '.join(CONTROL_METHODS)}")
+            check_method(m, CONTROL_METHODS)
     except ValueError as err:
         cli.error(str(err))
     out = Path(opts.out)

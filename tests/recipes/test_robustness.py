@@ -226,8 +226,7 @@ def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_da
         offset += len(t["reward"])
     flags = np.concatenate([np.full(len(t["reward"]), i >= 3) for i, t in enumerate(supp)])
     d = make_own(trajs[:1], supp, flags)
-    monkeypatch.setattr(control, "load", lambda cell, seed: control.ControlData(d.expert, d.supplementary,
-                                                                               d.is_corrupted, offline=d))  # fmt: skip
+    monkeypatch.setattr(control, "load", lambda cell, seed: control.ControlData(d))
     cfg = run.Config(control_steps=20, default="paper@steps=5")
     rows = [run.run_control("Hopper-v5:worse", m, 0, cfg) for m in ("nbcu", "iswbc")]
     for row, m in zip(rows, ("nbcu", "iswbc")):
