@@ -312,6 +312,10 @@ def run(cfg: Config, progress: bool = False, logger: str = "none", log_dir: str 
     the ones ``cfg``'s data fields name (the robustness suite's own corruptions); the normalised
     score's anchors are still ``cfg``'s (by default our expert's and the random policy's returns)."""
     torch.set_num_threads(cfg.threads)
+    if data is not None and (cfg.setting or cfg.subsample or cfg.expert or cfg.supplementary or cfg.corrupted_mask
+                             or cfg.data != "minari" or cfg.expert_source or cfg.random_source or cfg.replay_source):
+        raise ValueError("`data` given: the data fields of `cfg` (setting, subsample, expert, supplementary, "
+                         "corrupted_mask, data, *_source) would be ignored; leave them at their defaults")  # fmt: skip
     cfg = resolve(cfg)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     if data is None:

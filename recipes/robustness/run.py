@@ -308,7 +308,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     cli.add(GridOptions, skip=("logger",), defaults={"out": "runs/robustness"})
     args = cli.parse(argv)
     mode, opts = args.make(Mode), args.make(GridOptions)
-    cfg = replace(Config(), **{**(QUICK if mode.quick else {}), **args.given(Config)})
+    given = args.given(Config)
+    cfg = replace(Config(), **{**(QUICK if mode.quick else {}), **given})
+    unread = sorted({"control_methods", "control_steps", "control_trained_seeds"} & set(given))
+    if unread and not cfg.control_trained:
+        flags = ", ".join("--" + k.replace("_", "-") for k in unread)
+        cli.error(f"{flags} configure the trained control cells, and there are none (--control-trained is empty"
+                  f"{' under --quick' if mode.quick else ''}): add --control-trained ENV:SETTING or drop them")  # fmt: skip
     if cfg.paper_input not in ("classifier", "pixels"):
         cli.error(f"--paper-input should be 'classifier' or 'pixels', got {cfg.paper_input!r}")
     for m in cfg.methods:

@@ -212,7 +212,7 @@ def test_control_cells_parse_and_the_weaker_policy_is_a_fixed_perturbation_of_th
     assert np.abs(delta).mean() == pytest.approx(0.3 * np.abs(expert.weight).mean() * np.sqrt(2 / np.pi), rel=0.3)
 
 
-def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_data(monkeypatch, tmp_path) -> None:  # noqa: ANN001
+def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_data(monkeypatch, tmp_path, capsys) -> None:  # noqa: ANN001
     pytest.importorskip("gymnasium")
     pytest.importorskip("mujoco")
     from recipes.mujoco.data import collect, make_own
@@ -227,6 +227,14 @@ def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_da
     flags = np.concatenate([np.full(len(t["reward"]), i >= 3) for i, t in enumerate(supp)])
     d = make_own(trajs[:1], supp, flags)
     monkeypatch.setattr(control, "load", lambda cell, seed: control.ControlData(d))
+    from recipes.mujoco.train import Config as MujocoConfig
+    from recipes.mujoco.train import run as train_run
+
+    with pytest.raises(ValueError, match="would be ignored"):  # given data and a data field of the config
+        train_run(MujocoConfig(env="Hopper-v5", subsample=5, steps=1), data=d)
+    with pytest.raises(SystemExit):  # options of trained control cells, and none to read them
+        run.main(["--quick", "--control-steps", "10", "--report-only", "--out", str(tmp_path)])
+    assert "configure the trained control cells" in capsys.readouterr().err
     cfg = run.Config(control_steps=20, default="paper@steps=5")
     rows = [run.run_control("Hopper-v5:worse", m, 0, cfg) for m in ("nbcu", "iswbc")]
     for row, m in zip(rows, ("nbcu", "iswbc")):
