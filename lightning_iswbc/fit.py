@@ -169,7 +169,8 @@ def fit_weights(trusted: Dataset[Any] | Mapping[str, Tensor], supplementary: Dat
     est = resolve_estimator(estimator)
     post = as_postprocess(postprocess)
     ctx = FitContext(union, expert=trusted, input_key=input_key, target_key=target_key, target_embedding=target_embedding,
-                     device=device, seed=seed, inference_batch_size=inference_batch_size)  # fmt: skip
+                     device=device, seed=seed, inference_batch_size=inference_batch_size,
+                     postprocess=lambda log_ratio: post(log_ratio, require_nonzero=False))  # fmt: skip
     est.prepare(ctx)
     log_ratio = fit_estimator(est, ctx)
     weights = post(log_ratio)

@@ -22,6 +22,8 @@ from lightning_iswbc.estimators import (
     FactorisedClassifierRatio,
     FitContext,
     FoldSplit,
+    HeldOutSelection,
+    LabelRatio,
     MixtureActionRatio,
     PaperDiscriminator,
     ProductRatio,
@@ -301,7 +303,8 @@ def test_estimator_options_are_checked() -> None:
     assert isinstance(DiscriminatorCallback(expert, union).estimator, AutoEstimator)
     # What "auto" picks, by the data's kind.
     ctx = FitContext(union, target_embedding="onehot")
-    assert AutoEstimator().choose(ctx) == "factorised"
+    assert AutoEstimator().choose(ctx) == "select"
+    assert make_estimator("select").candidates == ("labels", "bc", "nbcu")
     cont_e, cont_s, _ = action_noise_problem(n_e=8, n_s=16)
     assert AutoEstimator().choose(FitContext(make_union(cont_e, cont_s))) == "conditional"
     starts = {"is_init": torch.arange(len(cont_e["obs"])) % 4 == 0}
@@ -710,14 +713,15 @@ def covariate_shift_problem(n_e: int = 200, n_s: int = 1000, shift: bool = True,
     return {"obs": xe, "action": label(xe)}, {"obs": xs, "action": label(xs)}, true
 
 
-def test_auto_follows_the_input_ratio_under_covariate_shift(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Through "auto": the input-shift test fires and the weights follow d_E/d_U (the factorised part
-    shrunk to a quick fit for the test's time; the input ratio is the default's own)."""
+def test_label_ratio_follows_the_input_ratio_under_covariate_shift(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Through "labels" (the label ratio "auto" offers its selection): the input-shift test fires and
+    the weights follow d_E/d_U (the factorised part shrunk to a quick fit for the test's time; the
+    input ratio is the default's own)."""
     import lightning_iswbc.estimators.auto as auto
 
-    monkeypatch.setattr(auto, "DISCRETE_DEFAULT", "factorised@steps=100@rounds=0")
+    monkeypatch.setattr(auto, "LABEL_RATIO", "factorised@steps=100@rounds=0")
     expert, supp, true = covariate_shift_problem()
-    r = fit_weights(expert, supp, "auto", target_embedding="onehot")
+    r = fit_weights(expert, supp, "labels", target_embedding="onehot")
     assert r.diagnostics["disc/input_shift"] == 1.0 and r.diagnostics["disc/input_shift_z"] > 5
     w = r.weights.double()
     ranks = torch.stack([w.argsort().argsort(), true.argsort().argsort()]).double()
@@ -725,27 +729,110 @@ def test_auto_follows_the_input_ratio_under_covariate_shift(monkeypatch: pytest.
     assert 0.75 <= float(w[:200].mean() / true[:200].mean()) <= 1.25
     # No shift: the test stays quiet and the weights are the factorised ratio's alone.
     expert, supp, _ = covariate_shift_problem(shift=False)
-    r = fit_weights(expert, supp, "auto", target_embedding="onehot")
+    r = fit_weights(expert, supp, "labels", target_embedding="onehot")
     assert r.diagnostics["disc/input_shift"] == 0.0
     alone = fit_weights(expert, supp, "factorised@steps=100@rounds=0", target_embedding="onehot")
     torch.testing.assert_close(r.weights, alone.weights)
 
 
-def test_auto_state_round_trip_keeps_the_next_fit_exact(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_label_ratio_state_round_trip_keeps_the_next_fit_exact(monkeypatch: pytest.MonkeyPatch) -> None:
     """A refit after load_state_dict (a resumed refresh) gives the weights the uninterrupted estimator gives."""
     import copy
 
     import lightning_iswbc.estimators.auto as auto
 
-    monkeypatch.setattr(auto, "DISCRETE_DEFAULT", "factorised@steps=20@rounds=0@hidden_sizes=8")
+    monkeypatch.setattr(auto, "LABEL_RATIO", "factorised@steps=20@rounds=0@hidden_sizes=8")
     monkeypatch.setattr(auto, "INPUT_RATIO", "crossfit@use_target=false@steps=300@hidden_sizes=32")
     expert, supp, _ = covariate_shift_problem(n_e=100, n_s=400)
     union = make_union(expert, supp)
-    a = AutoEstimator()
+    a = LabelRatio()
     a.fit(FitContext(union, target_embedding="onehot"))
-    b = AutoEstimator()
+    b = LabelRatio()
     b.load_state_dict(copy.deepcopy(a.state_dict()))
     again = FitContext(union, target_embedding="onehot", seed=1000)
     wa = a.fit(again)
     assert a.diagnostics["disc/input_shift"] == 1.0  # the input ratio is part of the weights
     torch.testing.assert_close(b.fit(FitContext(union, target_embedding="onehot", seed=1000)), wa)
+
+
+# ----------------------------------------------------------------------------- held-out selection
+def label_problem(n_e: int = 40, n_s: int = 400, flip: float = 0.0, seed: int = 0) -> tuple[dict, dict]:
+    """Two Gaussian blobs per class of 3; a share ``flip`` of the supplementary labels moved to the next class."""
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.tensor([[0.0, 2.0], [2.0, -1.0], [-2.0, -1.0]])
+
+    def draw(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        y = torch.randint(0, 3, (n,), generator=g)
+        return centres[y] + 0.8 * torch.randn(n, 2, generator=g), y
+
+    xe, ye = draw(n_e)
+    xs, ys = draw(n_s)
+    moved = torch.rand(n_s, generator=g) < flip
+    return {"obs": xe, "action": ye}, {"obs": xs, "action": torch.where(moved, (ys + 1) % 3, ys)}
+
+
+def test_selection_falls_back_to_bc_or_nbcu_by_the_held_out_trusted_samples() -> None:
+    """Every supplementary label moved to the next class: the trusted samples alone train the better
+    classifier, and the selection keeps BC; clean supplementary labels and 6 trusted samples: NBCU."""
+    cheap = {"steps": 300, "hidden_sizes": (16,), "folds": 3}
+    expert, supp = label_problem(flip=1.0)
+    r = fit_weights(expert, supp, HeldOutSelection(("bc", "nbcu"), **cheap), target_embedding="onehot")
+    d = r.diagnostics
+    assert d["disc/selected/bc"] == 1.0 and d["disc/select/bc/logloss"] < d["disc/select/nbcu/logloss"]
+    assert float(r.supplementary.max()) < 1e-9 and torch.allclose(r.trusted, torch.ones(40))
+    assert {f"disc/select/{c}/{k}" for c in ("bc", "nbcu") for k in ("logloss", "brier", "error")} <= set(d)
+    expert, supp = label_problem(n_e=6, flip=0.0)
+    r = fit_weights(expert, supp, HeldOutSelection(("bc", "nbcu"), **cheap), target_embedding="onehot")
+    assert r.diagnostics["disc/selected/nbcu"] == 1.0 and torch.allclose(r.weights, torch.ones(406))
+
+
+def test_selection_scores_candidates_as_the_learner_meets_them() -> None:
+    """The context's postprocess (fit_weights' and the callback's clip and δ) is what the criterion
+    draws by: a candidate whose every weight falls under δ scores +inf, and the other one is kept."""
+    expert, supp = label_problem(flip=0.0)
+    union = make_union(expert, supp)
+    seen: list[torch.Tensor] = []
+
+    def post(log_ratio: torch.Tensor) -> torch.Tensor:
+        seen.append(log_ratio)
+        return torch.where(log_ratio < -1, 0.0, 1.0) if bool((log_ratio < -1).any()) else torch.zeros_like(log_ratio)
+
+    ctx = FitContext(union, target_embedding="onehot", postprocess=post)
+    est = HeldOutSelection(("nbcu", "bc"), steps=50, hidden_sizes=(8,), folds=2)
+    est.fit(ctx)
+    assert len(seen) == 2  # each candidate's log-ratio went through it
+    assert est.scores_["nbcu"]["logloss"] == float("inf") and est.selected_ == "bc"
+
+
+def test_selection_refuses_what_it_cannot_score_fairly() -> None:
+    with pytest.raises(ValueError, match="fitted in sample"):
+        HeldOutSelection(("paper", "nbcu"))
+    with pytest.raises(ValueError, match="`criterion` should be one of logloss, brier, error"):
+        HeldOutSelection(("bc", "nbcu"), criterion="accuracy")
+    with pytest.raises(ValueError, match="at least two different candidates"):
+        HeldOutSelection(("bc", "bc"))
+    with pytest.raises(ValueError, match="unknown estimator"):
+        HeldOutSelection(("bc", "magic"))
+    cont_e, cont_s, _ = action_noise_problem(n_e=8, n_s=16)
+    with pytest.raises(ValueError, match="needs discrete targets"):
+        fit_weights(cont_e, cont_s, HeldOutSelection(("bc", "nbcu")))
+    assert make_estimator("select@criterion=brier").criterion == "brier"
+
+
+def test_selection_state_round_trip_and_the_kept_candidates_diagnostics() -> None:
+    import copy
+
+    expert, supp = label_problem(flip=0.5)
+    cheap = "factorised@steps=30@rounds=0@hidden_sizes=8@folds=2"
+    a = HeldOutSelection((cheap, "bc", "nbcu"), steps=100, hidden_sizes=(8,), folds=2)
+    union = make_union(expert, supp)
+    a.fit(FitContext(union, target_embedding="onehot"))
+    picked = a.selected_
+    assert a.diagnostics[f"disc/selected/{picked}"] == 1.0
+    prefix = "disc/" if picked == cheap else f"disc/{cheap}/"
+    assert any(k.startswith(prefix + "heldout") or k.startswith(prefix) for k in a.diagnostics)
+    b = HeldOutSelection((cheap, "bc", "nbcu"), steps=100, hidden_sizes=(8,), folds=2)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    assert (b.selected_, b.scores_) == (a.selected_, a.scores_)
+    again = FitContext(union, target_embedding="onehot", seed=1000)
+    torch.testing.assert_close(b.fit(again), a.fit(FitContext(union, target_embedding="onehot", seed=1000)))

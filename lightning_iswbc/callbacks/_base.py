@@ -21,7 +21,7 @@ Extension points (a new weighting rule is a subclass that implements the first t
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import lightning.pytorch as pl
@@ -228,10 +228,12 @@ class WeightingCallback(Callback):
         """Restore :meth:`rule_state` (called once :meth:`build` has run)."""
 
     # ----------------------------------------------------------------- helpers for rules
-    def context(self, pl_module: pl.LightningModule | None = None, fit_index: int = 0) -> FitContext:
+    def context(self, pl_module: pl.LightningModule | None = None, fit_index: int = 0,
+                postprocess: Callable[[Tensor], Tensor] | None = None) -> FitContext:
         """A :class:`~lightning_iswbc.estimators.FitContext` for this process: the Trainer's device,
-        rank and world size, the fit's seed (``seed + 1000 · fit_index``; draws from ``seed``) and,
-        under ``shared_backbone``, ``pl_module.features`` with the gradient stopped as ``encode``."""
+        rank and world size, the fit's seed (``seed + 1000 · fit_index``; draws from ``seed``),
+        under ``shared_backbone`` ``pl_module.features`` with the gradient stopped as ``encode``, and
+        ``postprocess`` (log-ratio → the weights the learner meets)."""
         if self._embedding is None:
             self._embedding = resolve_target_embedding(self.target_embedding, self.union, self.target_key, seed=self.seed)
         encode = None
@@ -245,7 +247,8 @@ class WeightingCallback(Callback):
         return FitContext(self.union, expert=self.expert, input_key=self.input_key, target_key=self.target_key,
                           target_embedding=self._embedding, encode=encode, device=self._device,
                           seed=self.seed + 1000 * fit_index, draw_seed=self.seed, rank=self._rank,
-                          world_size=self._world_size, inference_batch_size=self.inference_batch_size)  # fmt: skip
+                          world_size=self._world_size, inference_batch_size=self.inference_batch_size,
+                          postprocess=postprocess)  # fmt: skip
 
     def set_union_weights(self, w: Tensor, *, check_ranking: bool = False) -> None:
         """Keep ``w`` as every union sample's weight (and push it to the sampler). ``check_ranking``:

@@ -224,7 +224,8 @@ class DiscriminatorCallback(WeightingCallback):
     def _fit(self, pl_module: pl.LightningModule) -> None:
         """Fit the estimator on the union (as fit_weights does) and keep its weights."""
         rank_zero_info(f"DiscriminatorCallback: fitting the {self.estimator.name} estimator")
-        ctx = self.context(pl_module, fit_index=self._num_fits)
+        ctx = self.context(pl_module, fit_index=self._num_fits,
+                           postprocess=lambda log_ratio: self.postprocess(log_ratio, require_nonzero=False))
         self.estimator.prepare(ctx)
         log_ratio = fit_estimator(self.estimator, ctx)
         self._num_fits += 1

@@ -13,11 +13,20 @@ One module per family, each readable top to bottom:
   (``"factorised"``);
 - :mod:`~lightning_iswbc.estimators.mixture`: the action-noise mixture (``"mixture"``);
 - :mod:`~lightning_iswbc.estimators.compose`: products and episode pooling;
-- :mod:`~lightning_iswbc.estimators.auto`: the default (``"auto"``);
+- :mod:`~lightning_iswbc.estimators.select`: the held-out selection among weightings (``"select"``);
+- :mod:`~lightning_iswbc.estimators.auto`: the default (``"auto"``) and the label ratio with its
+  input-shift test (``"labels"``);
 - :mod:`~lightning_iswbc.estimators.registry`: names and option strings (:func:`make_estimator`).
 """
 
-from lightning_iswbc.estimators.auto import CONTINUOUS_DEFAULT, DISCRETE_DEFAULT, EPISODIC_DEFAULT, AutoEstimator
+from lightning_iswbc.estimators.auto import (
+    CONTINUOUS_DEFAULT,
+    DISCRETE_DEFAULT,
+    EPISODIC_DEFAULT,
+    LABEL_RATIO,
+    AutoEstimator,
+    LabelRatio,
+)
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator
 from lightning_iswbc.estimators.compose import EpisodePooled, ProductRatio
 from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscriminator
@@ -26,12 +35,14 @@ from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
 from lightning_iswbc.estimators.registry import REGISTRY, make_estimator
+from lightning_iswbc.estimators.select import HeldOutSelection
 from lightning_iswbc.functional.channel import fit_label_channel
 
-# "auto" builds the other estimators by name, so it is registered here, first, rather than in the registry.
+# "auto", "labels" and "select" build other estimators by name, so they are registered here ("auto"
+# first) rather than in the registry.
 _others = dict(REGISTRY)
 REGISTRY.clear()
-REGISTRY.update({"auto": AutoEstimator, **_others})
+REGISTRY.update({"auto": AutoEstimator, **_others, "labels": LabelRatio, "select": HeldOutSelection})
 #: The estimators' names.
 ESTIMATORS = tuple(REGISTRY)
 
@@ -39,6 +50,7 @@ __all__ = [
     "CONTINUOUS_DEFAULT",
     "DISCRETE_DEFAULT",
     "EPISODIC_DEFAULT",
+    "LABEL_RATIO",
     "ESTIMATORS",
     "REGISTRY",
     "AutoEstimator",
@@ -48,7 +60,9 @@ __all__ = [
     "EpisodePooled",
     "FactorisedClassifierRatio",
     "FitContext",
+    "LabelRatio",
     "FoldSplit",
+    "HeldOutSelection",
     "MixtureActionRatio",
     "PaperDiscriminator",
     "ProductRatio",

@@ -56,13 +56,16 @@ class FitContext:
         table_limit: the encoded ``x`` and ``y`` of the whole union are computed once per fit and the
             fit's batches read from that table when it holds at most this many numbers (default 2²⁵,
             128 MB in float32); larger unions are fetched and encoded batch by batch.
+        postprocess: log-ratio ``[n]`` → the weights the learner will meet (the callback's or
+            ``fit_weights``' clip and δ; default ``exp``). Only a selection among weightings reads it,
+            to score each candidate as it will be used.
     """
 
     def __init__(self, union: UnionDataset, *, expert: Dataset[Any] | Mapping[str, Tensor] | None = None,
                  input_key: str = "obs", target_key: str = "action", target_embedding: str | TargetEmbedding = "identity",
                  encode: Callable[[Tensor], Tensor] | None = None, device: torch.device | str = "cpu", seed: int = 0,
                  draw_seed: int | None = None, rank: int = 0, world_size: int = 1, inference_batch_size: int = 4096,
-                 table_limit: int = 2**25) -> None:  # fmt: skip
+                 table_limit: int = 2**25, postprocess: Callable[[Tensor], Tensor] | None = None) -> None:  # fmt: skip
         if not isinstance(union, UnionDataset):
             raise TypeError(f"`union` should be a UnionDataset from make_union(trusted, supplementary), "
                             f"got {type(union).__name__}")
@@ -83,6 +86,7 @@ class FitContext:
         self.draw_seed = seed if draw_seed is None else draw_seed
         self.rank, self.world_size = rank, world_size
         self.inference_batch_size, self.table_limit = inference_batch_size, table_limit
+        self.postprocess: Callable[[Tensor], Tensor] = postprocess or (lambda log_ratio: log_ratio.clamp(max=30).exp())
         self.target_embedding = resolve_target_embedding(target_embedding, union, target_key, seed=self.draw_seed)
         self.target_embedding.to(self.device)
         self.num_classes: int | None = getattr(self.target_embedding, "num_classes", None)

@@ -90,6 +90,20 @@ class FoldSplit:
         self.starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
         self._cache: list[tuple[Tensor, Tensor]] = []
 
+    @classmethod
+    def from_assignment(cls, fold: Tensor, folds: int) -> FoldSplit:
+        """A split with a given assignment (``fold[i]`` in ``0..folds-1``; a fold may be empty)."""
+        self = cls.__new__(cls)
+        self.n, self.folds = len(fold), folds
+        self.fold = fold.long().clone()
+        if self.n == 0 or int(self.fold.min()) < 0 or int(self.fold.max()) >= folds:
+            raise ValueError(f"a fold assignment should give every sample a fold in 0..{folds - 1}")
+        self.order = torch.argsort(self.fold, stable=True)
+        counts = torch.bincount(self.fold, minlength=folds)
+        self.starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+        self._cache = []
+        return self
+
     def _cumsum(self, weights: Tensor) -> Tensor:
         """``[0, cumsum(weights[order])]``, cached per weight tensor (a fit draws from the same few
         tensors at every step; recomputing is O(n) per step)."""

@@ -16,10 +16,11 @@ from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscri
 from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
+from lightning_iswbc.estimators.select import CRITERIA
 
 __all__ = ["REGISTRY", "make_estimator"]
 
-#: Name → class (``"auto"``, which builds the others by name, is added by the package).
+#: Name → class (``"auto"``, ``"labels"`` and ``"select"``, which build others by name, are added by the package).
 REGISTRY: dict[str, type[RatioEstimator]] = {
     "paper": PaperDiscriminator,
     "crossfit": CrossFitDiscriminator,
@@ -28,7 +29,7 @@ REGISTRY: dict[str, type[RatioEstimator]] = {
     "mixture": MixtureActionRatio,
 }
 #: Option words that are values, not numbers.
-_WORDS = ("auto", "forward", "weighted", "r2", "interpolates", "points", *EpisodePooled.STATISTICS)
+_WORDS = ("auto", "forward", "weighted", "r2", "interpolates", "points", *EpisodePooled.STATISTICS, *CRITERIA)
 #: Options of the episode pooling, not of the estimator.
 _POOL_OPTIONS = {"pool_episodes": "strength", "pool_stat": "statistic"}
 
@@ -54,7 +55,7 @@ def _option(text: str) -> Any:
 
 def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     """An estimator by name (``REGISTRY``: auto, paper, crossfit, conditional, factorised,
-    mixture), with options ``@``-separated as a command line writes them, or as keyword arguments.
+    mixture, labels, select), with options ``@``-separated as a command line writes them, or as keyword arguments.
 
     An option given both ways with different values, an option the estimator does not have, or a
     value it refuses raises, naming the valid options.

@@ -3,6 +3,10 @@
 ``ENV:SETTING[:SUBSAMPLE]`` cells, e.g. ``Hopper-v5:noisy_expert`` or ``Hopper-v5:worse:1``:
 
 - ``noisy_expert``, ``expert_random``: the MuJoCo recipe's (``recipes.mujoco.train.load_data``);
+- ``gaussian``: 10 clean expert trajectories plus ``n_worse`` trajectories of the expert acting with
+  Gaussian noise on every action (``a + σ·N(0, 1)``, σ = :data:`GAUSSIAN_SIGMA` of the action box's
+  half-width, clipped to the box), recorded as it acted (the corrupted part): noise centred on the
+  expert's action, unlike the recipe's uniform random actions;
 - ``worse``: the supplementary data are 10 clean expert trajectories plus ``n_worse`` trajectories of
   a weaker *deterministic* policy, recorded as it acted (its own states, its own actions; the
   corrupted part), as in D4RL's medium-expert sets. The committed experts have no earlier
@@ -28,7 +32,9 @@ from torch import Tensor
 if TYPE_CHECKING:  # the MuJoCo recipe needs gymnasium: imported where a cell is loaded
     from recipes.mujoco.data import OfflineData
 
-SETTINGS = ("noisy_expert", "expert_random", "worse")
+SETTINGS = ("noisy_expert", "expert_random", "gaussian", "worse")
+#: ``gaussian``: the noise's standard deviation, in half-widths of the action box.
+GAUSSIAN_SIGMA = 0.5
 #: The perturbation sizes :func:`medium` tries, largest first (the MLP experts need smaller ones).
 SIGMAS = (0.6, 0.3, 0.15, 0.08, 0.04)
 
@@ -42,9 +48,11 @@ class ControlData:
             :attr:`trusted`, :attr:`supplementary` and :attr:`is_corrupted` are its ``expert``,
             ``supplementary`` (``obs``, ``action`` float32 in [-1, 1], ``is_init`` and the rest of the
             recipe's keys) and ``is_corrupted`` (bool per supplementary transition).
-        worse_return: ``worse``: the weaker policy's mean return over its recorded episodes (NaN otherwise).
+        worse_return: ``worse``, ``gaussian``: the corrupted policy's mean return over its recorded
+            episodes (NaN otherwise).
         expert_return: the committed expert's measured mean return.
-        worse_sigma: ``worse``: the perturbation size of the weaker policy (NaN otherwise).
+        worse_sigma: ``worse``: the perturbation size of the weaker policy; ``gaussian``: the action
+            noise's σ (NaN otherwise).
     """
 
     offline: OfflineData
@@ -112,13 +120,25 @@ def medium(env: str, expert: Any, seed: int, sigmas: tuple[float, ...] = SIGMAS,
     raise RuntimeError(f"no perturbation of the {env} expert at sigma in {sigmas} scored within {band} of it")
 
 
+def gaussian_policy(act: Any, low: np.ndarray, high: np.ndarray, sigma: float, seed: int) -> Any:
+    """``act`` with Gaussian noise of ``sigma`` half-widths of the box ``[low, high]`` on every
+    action, clipped to the box; the noise is a seeded sequence."""
+    half = (high - low) / 2
+    rng = np.random.default_rng([40_000, seed])
+
+    def noisy(obs: np.ndarray) -> np.ndarray:
+        return np.clip(act(obs) + sigma * half * rng.standard_normal(half.shape), low, high).astype(np.float32)
+
+    return noisy
+
+
 def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
     """The data of a control cell (see the module docstring), deterministic in ``(spec, seed)``."""
     from recipes.mujoco.experts import ensure_minari, load_expert
 
     env, setting, every = parse(spec)
     expert = load_expert(env)
-    if setting != "worse":
+    if setting not in ("gaussian", "worse"):
         from recipes.mujoco.train import Config, load_data
 
         d = load_data(Config(env=env, setting=setting, seed=seed, subsample=every))
@@ -127,8 +147,15 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
 
     eid, _ = ensure_minari(env)
     source = load_minari(eid)
-    policy, sigma = medium(env, expert, seed)
-    weak = collect(env, policy.act, n_worse, seed=20_000 + 100 * seed)
+    if setting == "gaussian":
+        import gymnasium as gym
+
+        space = gym.make(env).action_space
+        act = gaussian_policy(expert.act, space.low, space.high, GAUSSIAN_SIGMA, seed)
+        weak, sigma = collect(env, act, n_worse, seed=50_000 + 100 * seed), GAUSSIAN_SIGMA
+    else:
+        policy, sigma = medium(env, expert, seed)
+        weak = collect(env, policy.act, n_worse, seed=20_000 + 100 * seed)
     supp, row = [], 0
     for t in [*source[1:11], *weak]:
         supp.append({**t, "row": np.arange(row, row + len(t["reward"]))})

@@ -162,6 +162,49 @@ def paired_table(pairs: Sequence[dict[str, Any]]) -> tuple[str, list[str]]:
     return text, lines
 
 
+#: The selection's candidates and the suite methods whose runs give each one's true score.
+CANDIDATE_METHODS = {"labels": "iswbc_labels", "bc": "bc", "nbcu": "nbcu"}
+
+
+def selection_table(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> tuple[str, list[str]]:
+    """The default's held-out selection per trained cell: what it picked on each seed, whether that
+    was the candidate with the best test score on that seed (a hit), the regret (points: the best
+    candidate's score minus the picked one's), and each candidate's held-out criterion; and the
+    reading lines (hit rate, mean and worst regret). Seeds that lack a candidate's run are left out."""
+    by = {(r["cell"], r["method"], int(r["seed"])): r for r in rows}
+    body, hits, regrets = [], 0, []
+    for cell in cells:
+        picks, cell_regret, crit = [], [], {}
+        for (c, m, seed), r in sorted(by.items(), key=lambda kv: kv[0][2]):
+            sel = r.get("selection") if c == cell and m == DEFAULT else None
+            if not sel:
+                continue
+            chosen = next((k.removeprefix("selected/") for k, v in sel.items()
+                           if k.startswith("selected/") and v and k != "selected/select"), None)  # fmt: skip
+            cand = [k.split("/")[1] for k in sel if k.startswith("select/") and k.endswith("/logloss")]
+            true = {k: points(by[(cell, CANDIDATE_METHODS[k], seed)]) for k in cand
+                    if k in CANDIDATE_METHODS and (cell, CANDIDATE_METHODS[k], seed) in by}  # fmt: skip
+            for k in cand:
+                crit.setdefault(k, []).append(float(sel[f"select/{k}/logloss"]))
+            if chosen is None or len(true) < len(cand):
+                continue
+            best = max(true.values())
+            picks.append(chosen)
+            cell_regret.append(best - true[chosen])
+            hits += true[chosen] >= best
+            regrets.append(best - true[chosen])
+        if not picks:
+            continue
+        body.append([cell, ", ".join(picks), f"{sum(x == 0 for x in cell_regret)}/{len(picks)}",
+                     f"{statistics.fmean(cell_regret):.1f}",
+                     ", ".join(f"{k} {statistics.fmean(v):.2f}" for k, v in crit.items())])  # fmt: skip
+    text = markdown(["cell", "picked (per seed)", "hits", "regret (points)", "held-out trusted log-loss"], body)
+    lines = [] if not regrets else [
+        f"Hit rate {hits} of {len(regrets)} (cell, seed) pairs; regret {statistics.fmean(regrets):.1f} points on "
+        f"average, {max(regrets):.1f} at worst."]  # fmt: skip
+    return text, lines
+
+
 def control_table(rows: Sequence[dict[str, Any]], cells: Sequence[str], estimators: Sequence[str]) -> str:
     """Weight-only cells: the weights' quality per cell and estimator, mean ± SE over seeds."""
     groups = group(rows, ("cell", "estimator"))

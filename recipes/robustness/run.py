@@ -5,9 +5,11 @@ Two kinds of cells:
 - **trained** (digits, ``recipes/robustness/corruptions.py``): symmetric, pair-flip, two-class,
   instance-dependent noise, out-of-distribution rows, covariate shift with its true ratio known,
   10 / 100 / 1000 trusted samples. Each cell trains the digits recipe's learner (its ``Classifier``,
-  MLP 64-256-256-10, Adam 1e-3, batch 64) on five data selections: ``bc`` (trusted only), ``nbcu``
+  MLP 64-256-256-10, Adam 1e-3, batch 64) on six data selections: ``bc`` (trusted only), ``nbcu``
   (the union, weight 1), ``iswbc`` (the union weighted by ``DiscriminatorCallback`` with the
-  library's default estimator, ``estimator="auto"``), ``iswbc_paper`` (the same with the paper's
+  library's default estimator, ``estimator="auto"``: on labels the held-out selection among the
+  label ratio, BC and NBCU), ``iswbc_labels`` (the same with the label ratio, ``"labels"``, so each
+  pick can be scored against the candidates' own runs), ``iswbc_paper`` (the same with the paper's
   in-sample discriminator on [pixels, one-hot label], fitted before training) and ``oracle``
   (trusted + the clean supplementary rows; it alone reads the corruption flags). Both ISW-BC
   methods post-process their weights alike (capped at ``clip_max``, under ``delta`` dropped).
@@ -48,13 +50,13 @@ from recipes.digits.run import Classifier
 from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_paper", "oracle")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_paper", "oracle")
 #: Learners of the trained control cells: every method of the recipes' one factory.
 CONTROL_METHODS = ALL_METHODS
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
               "covariate@100", "symmetric:0.4@10", "symmetric:0.4@1000", "instance@10", "instance@1000")  # fmt: skip
 FULL_CONTROL = tuple(f"{env}:{s}" for env in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5")
-                     for s in ("noisy_expert", "expert_random", "worse")) + ("Hopper-v5:worse:1",)  # fmt: skip
+                     for s in ("noisy_expert", "expert_random", "gaussian", "worse")) + ("Hopper-v5:worse:1",)  # fmt: skip
 
 
 @dataclass
@@ -63,7 +65,8 @@ class Config:
 
     Attributes:
         cells: trained digits cells, ``kind[:rate][@n_trusted]`` (``recipes/robustness/corruptions.py``).
-        methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_paper, oracle.
+        methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_labels (the
+            estimator ``"labels"``, one of the default's candidates on labels), iswbc_paper, oracle.
         seeds: seeds of the trained cells (the split, the corruption, the networks, the batches).
         steps: classifier gradient steps of every method (the digits recipe's 1500).
         batch_size: classifier batch size (the digits recipe's).
@@ -114,6 +117,7 @@ class Config:
 
 #: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
 QUICK = {"cells": ["instance@100", "concentrated:0.6@100", "ood:0.3@100", "covariate@100"], "seeds": [0, 1],
+         "methods": ["bc", "nbcu", "iswbc", "iswbc_labels", "oracle"],
          "control": ["Hopper-v5:noisy_expert", "Hopper-v5:worse"], "control_estimators": ["auto", "paper", "crossfit"],
          "control_seeds": [0], "control_trained": []}  # fmt: skip
 
@@ -137,8 +141,9 @@ def _callback(trusted: dict, union: Any, method: str, cfg: Config, seed: int) ->
     """The training-time weighting: ``DiscriminatorCallback`` with the default estimator fitted before
     training, or the paper's (on the classifier's features, refitted every 10 epochs, or on pixels, once)."""
     post = WeightPostprocess(clip_max=cfg.clip_max, delta=cfg.delta)
-    if method == "iswbc":
-        return DiscriminatorCallback(trusted, union, cfg.default, target_embedding="onehot", postprocess=post, seed=seed)
+    if method in ("iswbc", "iswbc_labels"):
+        est = cfg.default if method == "iswbc" else "labels"
+        return DiscriminatorCallback(trusted, union, est, target_embedding="onehot", postprocess=post, seed=seed)
     features = cfg.paper_input == "classifier"
     est = make_estimator(cfg.paper, optimizer_kwargs={"lr": 1e-3, "weight_decay": 1e-4}) if features else cfg.paper
     return DiscriminatorCallback(trusted, union, est, target_embedding="onehot", postprocess=post, seed=seed,
@@ -161,7 +166,7 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
     elif method == "oracle":
         clean = ~d.is_corrupted
         train = TensorDictDataset({k: torch.cat([d.trusted[k], d.supplementary[k][clean]]) for k in d.trusted})
-    elif method in ("nbcu", "iswbc", "iswbc_paper"):
+    elif method in ("nbcu", "iswbc", "iswbc_labels", "iswbc_paper"):
         train = make_union(d.trusted, d.supplementary, is_corrupted=d.is_corrupted)
         if method != "nbcu":
             callbacks.append(_callback(d.trusted, train, method, cfg, seed))
@@ -186,6 +191,9 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
         w = callbacks[0].weights
         is_trusted = torch.arange(len(w)) < len(d.trusted["action"])
         row |= report.weight_quality(w, is_trusted, d.is_corrupted, d.true_ratio)
+        diag = callbacks[0].estimator.diagnostics
+        row["selection"] = {k.removeprefix("disc/"): v for k, v in diag.items()
+                            if k.startswith(("disc/select", "disc/labels/input_shift", "disc/input_shift"))}  # fmt: skip
     return row
 
 
@@ -243,7 +251,7 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
     for c in cfg.cells:
         for seed in cfg.seeds:
             for m in cfg.methods:
-                est = {"iswbc": {"estimator": cfg.default},
+                est = {"iswbc": {"estimator": cfg.default}, "iswbc_labels": {"estimator": "labels"},
                        "iswbc_paper": {"estimator": cfg.paper, "paper_input": cfg.paper_input}}.get(m, {})  # fmt: skip
                 post = {"clip_max": cfg.clip_max, "delta": cfg.delta} if est else {}
                 cells.append(Cell(f"{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("trained", c, m, seed, cfg),
@@ -289,6 +297,10 @@ def write_report(rows: list[dict[str, Any]], out: Path, header: str) -> str:
     if pairs:
         parts += ["## The default (`iswbc`) paired with the others (same seeds; points of accuracy or normalised "
                   "return, ± SE, `*` beyond 2 SE)", paired_md, "\n".join(f"- {line}" for line in reading)]  # fmt: skip
+    sel_md, sel_reading = report.selection_table(trained, cells)
+    if sel_reading:
+        parts += ["## The default's held-out selection (digits cells): its pick against the candidates' test scores",
+                  sel_md, "\n".join(f"- {line}" for line in sel_reading)]  # fmt: skip
     if weights:
         controls = list(dict.fromkeys(r["cell"] for r in weights))
         estimators = list(dict.fromkeys(r["estimator"] for r in weights))

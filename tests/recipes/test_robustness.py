@@ -202,6 +202,17 @@ def test_control_cells_parse_and_the_weaker_policy_is_a_fixed_perturbation_of_th
         parse_control("Hopper-v5:full_replay")
     with pytest.raises(ValueError, match="positive whole number"):
         parse_control("Hopper-v5:worse:0")
+    assert parse_control("Ant-v5:gaussian") == ("Ant-v5", "gaussian", 20)
+    from recipes.robustness.control import gaussian_policy
+
+    low, high = -np.ones(3, dtype=np.float32), np.ones(3, dtype=np.float32)
+    noisy = gaussian_policy(lambda obs: np.array([0.0, 0.0, 0.9]), low, high, 0.5, seed=0)
+    acts = np.stack([noisy(None) for _ in range(4000)])
+    assert acts.dtype == np.float32 and (acts >= -1).all() and (acts <= 1).all()
+    assert np.abs(acts[:, :2].mean(0)).max() < 0.03 and np.allclose(acts[:, :2].std(0), 0.5, atol=0.03)
+    assert (acts[:, 2] == 1).mean() > 0.3  # clipped at the box
+    again = gaussian_policy(lambda obs: np.zeros(3), low, high, 0.5, seed=0)
+    assert np.array_equal(again(None), gaussian_policy(lambda obs: np.zeros(3), low, high, 0.5, seed=0)(None))
     pytest.importorskip("gymnasium")
     from recipes.mujoco.experts import load_expert
 
@@ -246,3 +257,23 @@ def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_da
     md = run.write_report(two, tmp_path, "# t")
     assert "## Trained control cells" in md and "| Hopper-v5:worse | iswbc | 2 |" in md
     assert "| Hopper-v5:worse |" in md.split("## The default")[1] and (tmp_path / "paired.png").exists()
+
+
+def test_selection_table_scores_each_pick_against_the_candidates_runs() -> None:
+    from recipes.robustness.report import selection_table
+
+    def sel(picked: str) -> dict:
+        return {"selected/select": 1.0, f"selected/{picked}": 1.0,
+                **{f"select/{c}/logloss": v for c, v in (("labels", 0.3), ("bc", 0.5), ("nbcu", 0.9))}}
+
+    acc = {("bc", 0): 0.90, ("nbcu", 0): 0.80, ("iswbc_labels", 0): 0.95,
+           ("bc", 1): 0.90, ("nbcu", 1): 0.80, ("iswbc_labels", 1): 0.85}
+    rows = [{"cell": "a@1", "method": m, "seed": s, "accuracy": a} for (m, s), a in acc.items()]
+    rows += [{"cell": "a@1", "method": "iswbc", "seed": 0, "accuracy": 0.95, "selection": sel("labels")},
+             {"cell": "a@1", "method": "iswbc", "seed": 1, "accuracy": 0.85, "selection": sel("labels")}]
+    text, lines = selection_table(rows, ["a@1"])
+    assert "| a@1 | labels, labels | 1/2 | 2.5 | labels 0.30, bc 0.50, nbcu 0.90 |" in text
+    assert lines == ["Hit rate 1 of 2 (cell, seed) pairs; regret 2.5 points on average, 5.0 at worst."]
+    # a seed without every candidate's run is not scored
+    text, lines = selection_table([r for r in rows if (r["method"], r["seed"]) != ("bc", 1)], ["a@1"])
+    assert "| a@1 | labels | 1/1 | 0.0 |" in text

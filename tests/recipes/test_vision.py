@@ -218,7 +218,7 @@ def test_iswbc_takes_the_named_estimator_and_its_row_says_so() -> None:
 
     default = _weighting_callback("iswbc", expert, union, 3, TrainConfig(), seed=0)
     ctx = FitContext(union, expert=expert, input_key="features", target_key="label", target_embedding="onehot")
-    assert default.estimator.choose(ctx) == DISCRETE_DEFAULT == "factorised"  # the callback's default for labels
+    assert default.estimator.choose(ctx) == DISCRETE_DEFAULT == "select"  # the callback's default for labels
     named = _weighting_callback("iswbc", expert, union, 3, TrainConfig(estimator="crossfit"), seed=0)
     assert named.estimator.name == "crossfit"
     paper = _weighting_callback("iswbc_paper", expert, union, 3, TrainConfig(batch_size=10, disc_epochs=2), seed=0)
