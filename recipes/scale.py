@@ -7,13 +7,15 @@ copies) and 1 000 trusted ones goes through what a user runs:
 1. ``make_union`` (above 1 GiB the union indexes the memory-mapped arrays in place);
 2. ``fit_weights`` with the paper's discriminator (``PaperDiscriminator``, 300 steps of a
    64-64 MLP: a fixed cost, as the callback's ``pretrain`` schedule fits it) and the union-wide
-   weights by batched inference (one pass over every sample, linear in ``n``), timed apart;
+   weights by batched inference (one pass over every sample, linear in ``n``), timed apart; or,
+   with ``--estimator auto`` (or any name ``make_estimator`` reads), that estimator's whole fit;
 3. one epoch of ``ImportanceWeightedSampler`` draws (``n`` indices by inverse CDF).
 
 A last row draws from 2²⁴ + 1 weights, beyond ``torch.multinomial``'s limit of 2²⁴
 categories, which the same call shows failing. Run::
 
     python -m recipes.scale --sizes 100000,1000000,10000000 --out runs/scale
+    python -m recipes.scale --sizes 10000000 --estimator auto --out runs/scale_auto
 
 Peak memory is the process's peak resident set (``VmHWM``, reset before each stage where the
 kernel allows it); memory-mapped pages that were read count in it.
@@ -83,7 +85,7 @@ def write_data(folder: Path, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndar
     return np.load(xp, mmap_mode="r+"), np.load(yp, mmap_mode="r+")
 
 
-def measure(n: int, folder: Path) -> list[dict[str, Any]]:
+def measure(n: int, folder: Path, estimator: str = "paper") -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
 
     def stage(name: str, fn: Any) -> Any:
@@ -103,10 +105,17 @@ def measure(n: int, folder: Path) -> list[dict[str, Any]]:
     union = stage("make_union", lambda: make_union(trusted, TensorDictDataset({"x": torch.from_numpy(x),
                                                                                "y": torch.from_numpy(y)})))
     keys = {"input_key": "x", "target_key": "y", "target_embedding": OneHotEmbedding(2), "inference_batch_size": 65536}
-    est = PaperDiscriminator(steps=300, hidden_sizes=(64, 64), batch_size=256)
-    result = stage("fit + union-wide weights", lambda: fit_weights(trusted, union, est, **keys))
-    ctx = FitContext(union, expert=trusted, **keys)
-    stage("union-wide weights alone (one pass)", lambda: est.union_logits(ctx))
+    if estimator == "paper":
+        est = PaperDiscriminator(steps=300, hidden_sizes=(64, 64), batch_size=256)
+        result = stage("fit + union-wide weights", lambda: fit_weights(trusted, union, est, **keys))
+        ctx = FitContext(union, expert=trusted, **keys)
+        stage("union-wide weights alone (one pass)", lambda: est.union_logits(ctx))
+    else:
+        result = stage(f"fit_weights, estimator={estimator!r}", lambda: fit_weights(trusted, union, estimator, **keys))
+        picked = sorted(k.removeprefix("disc/selected/") for k, v in result.diagnostics.items()
+                        if k.startswith("disc/selected/") and v)  # fmt: skip
+        if picked:
+            print(f"n={n:>9} picked: {', '.join(picked)}", flush=True)
     w = result.weights
     assert len(w) == len(union)
     sampler = ImportanceWeightedSampler(w, num_samples=len(union), seed=0)
@@ -138,9 +147,18 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--data-dir", type=Path, default=Path("runs/scale/data"), help="where the .npy files go")
     p.add_argument("--out", type=Path, default=Path("runs/scale"))
     p.add_argument("--skip-multinomial", action="store_true", help="skip the 2²⁴+1 row")
+    p.add_argument("--estimator", default="paper", help="'paper' (fit and one pass timed apart) or any estimator "
+                   "name make_estimator reads, e.g. 'auto', timed as one fit")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    rows = [r for n in (int(s) for s in a.sizes.split(",")) for r in measure(n, a.data_dir)]
+    if a.estimator != "paper":
+        from lightning_iswbc.estimators import make_estimator
+
+        try:
+            make_estimator(a.estimator)
+        except (TypeError, ValueError) as err:
+            p.error(str(err))
+    rows = [r for n in (int(s) for s in a.sizes.split(",")) for r in measure(n, a.data_dir, a.estimator)]
     if not a.skip_multinomial:
         rows += beyond_multinomial()
     a.out.mkdir(parents=True, exist_ok=True)

@@ -836,3 +836,39 @@ def test_selection_state_round_trip_and_the_kept_candidates_diagnostics() -> Non
     assert (b.selected_, b.scores_) == (a.selected_, a.scores_)
     again = FitContext(union, target_embedding="onehot", seed=1000)
     torch.testing.assert_close(b.fit(again), a.fit(FitContext(union, target_embedding="onehot", seed=1000)))
+
+
+def test_selection_refit_fits_each_estimator_candidate_without_each_folds_trusted_samples(
+        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """``refit=True``: one fit on everything (the weights returned) and one per fold on the union
+    without that fold's trusted samples, so no candidate has seen what it is scored on."""
+    from lightning_iswbc.estimators import REGISTRY, RatioEstimator
+
+    seen: list[tuple[int, int]] = []
+
+    class Counting(RatioEstimator):
+        name = "counting"
+
+        def fit(self, ctx: FitContext) -> torch.Tensor:
+            seen.append((len(ctx.union), int(ctx.union.is_expert.sum())))
+            return torch.where(ctx.union.is_expert, 0.0, -0.1)
+
+    monkeypatch.setitem(REGISTRY, "counting", Counting)
+    expert, supp = label_problem(n_e=12, n_s=60)
+    union = make_union(expert, supp)
+    est = HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3, refit=True)
+    est.fit(FitContext(union, target_embedding="onehot"))
+    assert seen == [(72, 12), (68, 8), (68, 8), (68, 8)]
+    seen.clear()
+    HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3).fit(FitContext(union, target_embedding="onehot"))
+    assert seen == [(72, 12)]
+
+
+def test_crossfit_early_stopping_with_folds_that_hold_no_trusted_sample() -> None:
+    """Three trusted samples over five folds: the folds without one borrow another's for early
+    stopping instead of failing (the input-shift test meets this on a handful of trusted samples)."""
+    expert, supp = label_problem(n_e=3, n_s=200)
+    r = fit_weights(expert, supp, "crossfit@use_target=false@early_stopping=true@steps=40@hidden_sizes=8",
+                    target_embedding="onehot")  # fmt: skip
+    assert r.weights.shape == (203,) and bool(torch.isfinite(r.log_ratio).all())
+    assert "disc/input_steps_kept" in r.diagnostics or any(k.endswith("_steps_kept") for k in r.diagnostics)

@@ -150,13 +150,19 @@ class CrossFitDiscriminator(RatioEstimator):
 
     def _holdout(self, ens: FoldEnsemble, is_e: Tensor) -> tuple[Tensor, Tensor]:
         """Member ``k``'s held-out samples, from fold ``k``: ``[M, T]`` trusted and ``[M, H]`` union
-        indices (rows padded by repetition), fixed for the whole fit."""
+        indices (rows padded by repetition), fixed for the whole fit. A fold with no trusted sample
+        (a handful of trusted samples over the folds) borrows the next fold's that has one: that
+        member early-stops on trusted samples it trained on, where it would otherwise have none."""
         g = torch.Generator().manual_seed(ens.ctx.seed + 31 * ens.tag)
         rows_e, rows_u = [], []
         for k in range(ens.folds):
             idx = ens.split.order[ens.split.starts[k] : ens.split.starts[k + 1]]
             rows_e.append(idx[is_e[idx]])
             rows_u.append(idx[torch.randperm(len(idx), generator=g)[: self.holdout_size]])
+        if any(len(r) == 0 for r in rows_e):  # at least one fold has one: the estimators need 2 trusted samples
+            m = len(rows_e)
+            rows_e = [r if len(r) else next(rows_e[(k + j) % m] for j in range(1, m) if len(rows_e[(k + j) % m]))
+                      for k, r in enumerate(rows_e)]  # fmt: skip
 
         def pad(rows: list[Tensor]) -> Tensor:
             width = max(len(r) for r in rows)

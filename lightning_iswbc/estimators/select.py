@@ -7,7 +7,9 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.utils.data import Dataset
 
+from lightning_iswbc.data import UnionDataset, fetch_batch
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator, encoded_batch, trusted_folds
 from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit, check_common
 
@@ -38,11 +40,13 @@ class HeldOutSelection(RatioEstimator):
     ``"bc"`` and ``"nbcu"`` compete too, so the selection falls back to either where the
     estimators' weights train a worse classifier than the trusted samples alone or the whole union.
 
-    Each candidate is fitted once, on all the data: the held-out trusted samples are out of the
-    criterion's classifiers but not out of the candidates' fits. A cross-fitted candidate weights
-    every sample by a model that never saw it, but its heads have seen the held-out trusted samples
-    of the other folds, which can favour it a little; an in-sample candidate (``"paper"``) would
-    have seen the very samples it is scored on, so it is refused.
+    By default each candidate is fitted once, on all the data: the held-out trusted samples are out
+    of the criterion's classifiers but not out of the candidates' fits. A cross-fitted candidate
+    weights every sample by a model that never saw it, but its heads have seen the held-out trusted
+    samples of the other folds, which favours it where the trusted set is small; an in-sample
+    candidate (``"paper"``) would have seen the very samples it is scored on, so it is refused.
+    ``refit=True`` fits every estimator candidate again for each fold without that fold's trusted
+    samples (``folds`` more fits each), so nothing it is scored on has been seen.
 
     For discrete targets (labels, discrete actions) only: the criterion is a classifier's. With one
     trusted trajectory in control, no held-out criterion tried agreed with returns
@@ -53,6 +57,7 @@ class HeldOutSelection(RatioEstimator):
         criterion: what ranks them (:data:`CRITERIA`); all three are logged.
         folds: folds of the trusted samples.
         steps, batch_size, hidden_sizes, lr: the criterion's classifiers (Adam).
+        refit: fit the estimator candidates once per fold, the fold's trusted samples left out.
 
     Example:
         >>> HeldOutSelection(candidates=("nbcu", "crossfit")).name
@@ -63,7 +68,7 @@ class HeldOutSelection(RatioEstimator):
 
     def __init__(self, candidates: Sequence[str] = ("labels", "bc", "nbcu"), criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
-                 lr: float = 1e-3) -> None:  # fmt: skip
+                 lr: float = 1e-3, refit: bool = False) -> None:  # fmt: skip
         super().__init__()
         check_common(folds, steps, batch_size)
         candidates = tuple(candidates)
@@ -83,6 +88,7 @@ class HeldOutSelection(RatioEstimator):
                                  "cross-fitted estimator ('crossfit', 'factorised', 'labels') or 'bc'/'nbcu'")  # fmt: skip
         self.candidates, self.criterion, self.folds = candidates, criterion, folds
         self.steps, self.batch_size, self.hidden_sizes, self.lr = steps, batch_size, tuple(hidden_sizes), lr
+        self.refit = refit
         self.selected_: str | None = None
         self.scores_: dict[str, dict[str, float]] = {}
         self._inner: dict[str, RatioEstimator] = {}
@@ -106,7 +112,10 @@ class HeldOutSelection(RatioEstimator):
                 self._inner[c] = est
                 log_w = est.fit(ctx).detach().float().cpu()
             logs.append(log_w.cpu())
-        self.scores_ = self._scores(ctx, [ctx.postprocess(lw) for lw in logs])
+        fold, k = self._folds(ctx)
+        weights = [ctx.postprocess(lw) for lw in logs]
+        per_fold = self._refitted(ctx, fold, k) if self.refit else None
+        self.scores_ = self._scores(ctx, weights, fold, k, per_fold)
         ranked = [s[self.criterion] for s in self.scores_.values()]
         best = min(range(len(ranked)), key=lambda i: (ranked[i], i))
         self.selected_ = self.candidates[best]
@@ -119,24 +128,57 @@ class HeldOutSelection(RatioEstimator):
         self._fits += 1
         return logs[best].to(ctx.device)
 
-    def _scores(self, ctx: FitContext, weights: list[Tensor]) -> dict[str, dict[str, float]]:
-        """Every candidate's mean held-out trusted score, per criterion."""
-        assert ctx.num_classes is not None
-        n_c, k = ctx.num_classes, trusted_folds(ctx, self.folds)
-        is_e = ctx.union.is_expert
+    def _folds(self, ctx: FitContext) -> tuple[Tensor, int]:
+        """Folds 0..k-1 split the trusted samples; the supplementary ones are in fold k, which no
+        member leaves out."""
+        k, is_e = trusted_folds(ctx, self.folds), ctx.union.is_expert
         n_e = int(is_e.sum())
-        # Folds 0..k-1 split the trusted samples; the supplementary ones are in fold k, which no
-        # member leaves out.
         fold = torch.full((len(is_e),), k, dtype=torch.long)
         g = torch.Generator().manual_seed(ctx.seed + 7919 * (self._fits + 31))
         fold[torch.nonzero(is_e).reshape(-1)[torch.randperm(n_e, generator=g)]] = torch.arange(n_e) % k
+        return fold, k
+
+    def _refitted(self, ctx: FitContext, fold: Tensor, k: int) -> dict[str, list[Tensor]]:
+        """Per estimator candidate, per fold: its post-processed weights on the whole union, fitted
+        without the fold's trusted samples (which get weight 0)."""
+        from lightning_iswbc.estimators.registry import make_estimator
+
+        out: dict[str, list[Tensor]] = {}
+        supp = torch.nonzero(fold == k).reshape(-1)
+        for c in self.candidates:
+            if c in BASELINES:
+                continue
+            out[c] = []
+            for f in range(k):
+                keep = torch.nonzero((fold != f) & (fold != k)).reshape(-1)
+                sub = UnionDataset(_Rows(ctx.union, keep), _Rows(ctx.union, supp))
+                sub_ctx = FitContext(sub, input_key=ctx.input_key, target_key=ctx.target_key,
+                                     target_embedding=ctx.target_embedding, encode=ctx.encode, device=ctx.device,
+                                     seed=ctx.seed + 613 * (f + 1), draw_seed=ctx.draw_seed + 613 * (f + 1),
+                                     rank=ctx.rank, world_size=ctx.world_size,
+                                     inference_batch_size=ctx.inference_batch_size, table_limit=ctx.table_limit)  # fmt: skip
+                w = torch.zeros(len(fold))
+                w[torch.cat([keep, supp])] = ctx.postprocess(make_estimator(c).fit(sub_ctx).detach().float().cpu())
+                out[c].append(w)
+        return out
+
+    def _scores(self, ctx: FitContext, weights: list[Tensor], fold: Tensor, k: int,
+                per_fold: dict[str, list[Tensor]] | None = None) -> dict[str, dict[str, float]]:
+        """Every candidate's mean held-out trusted score, per criterion (``per_fold``: the refitted
+        candidates' weights, one per fold, instead of ``weights``)."""
+        assert ctx.num_classes is not None
+        n_c, is_e = ctx.num_classes, ctx.union.is_expert
+        n_e = int(is_e.sum())
         split = FoldSplit.from_assignment(fold, k + 1)
+        per_fold = per_fold or {}
         # A candidate that leaves no weight outside some fold (every weight under δ, say) trains no
         # classifier there: it scores +inf, and its members draw uniformly so the others train as usual.
-        usable = [bool(all(w[(fold != f) & (w > 0)].numel() for f in range(k))) for w in weights]
-        weights = [w if ok else torch.ones_like(w) for w, ok in zip(weights, usable)]
+        fold_w = [per_fold.get(c) or [w] * k for c, w in zip(self.candidates, weights)]
+        usable = [bool(all(ws[f][(fold != f) & (ws[f] > 0)].numel() for f in range(k))) for ws in fold_w]
+        fold_w = [ws if ok else [torch.ones(len(fold))] * k for ws, ok in zip(fold_w, usable)]
+        shared = [all(w is ws[0] for w in ws) for ws in fold_w]
         x0, _ = encoded_batch(ctx, torch.zeros(1, 1, dtype=torch.long))
-        members = len(weights) * k
+        members = len(self.candidates) * k
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(ctx.seed + 104729 * (self._fits + 31))
             net = EnsembleMLP(members, x0.shape[-1], self.hidden_sizes, n_c).to(ctx.device)
@@ -144,7 +186,9 @@ class HeldOutSelection(RatioEstimator):
         member_fold = torch.arange(k)
         for s in range(self.steps):
             gen = ctx.generator(81, self._fits, s)
-            idx = torch.cat([split.draw_outside(member_fold, self.batch_size, w, gen) for w in weights])
+            idx = torch.cat([split.draw_outside(member_fold, self.batch_size, ws[0], gen) if one else
+                             torch.cat([split.draw_outside(member_fold[f:f + 1], self.batch_size, ws[f], gen)
+                                        for f in range(k)]) for ws, one in zip(fold_w, shared)])  # fmt: skip
             x, y = encoded_batch(ctx, idx)
             loss = nn.functional.cross_entropy(net(x).reshape(-1, n_c), y.reshape(-1).long())
             opt.zero_grad(set_to_none=True)
@@ -184,3 +228,23 @@ class HeldOutSelection(RatioEstimator):
         for c, inner in state.get("inner", {}).items():
             self._inner[c] = make_estimator(c)
             self._inner[c].load_state_dict(inner)
+
+
+class _Rows(Dataset[dict[str, Any]]):
+    """Some rows of a union as a plain dataset (its ``index`` and ``is_expert`` tags dropped), to
+    build a smaller union from."""
+
+    def __init__(self, union: UnionDataset, idx: Tensor) -> None:
+        self.union, self.idx = union, idx
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def _strip(self, sample: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in sample.items() if k not in ("index", "is_expert")}
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self._strip(dict(self.union[int(self.idx[i])]))
+
+    def __getitems__(self, indices: list[int]) -> dict[str, Any]:
+        return self._strip(fetch_batch(self.union, self.idx[torch.as_tensor(indices, dtype=torch.long)]))
