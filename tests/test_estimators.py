@@ -817,6 +817,10 @@ def test_selection_refuses_what_it_cannot_score_fairly() -> None:
     with pytest.raises(ValueError, match="needs discrete targets"):
         fit_weights(cont_e, cont_s, HeldOutSelection(("bc", "nbcu")))
     assert make_estimator("select@criterion=brier").criterion == "brier"
+    from lightning_iswbc.estimators.registry import _WORDS
+    from lightning_iswbc.estimators.select import CRITERIA
+
+    assert set(CRITERIA) <= set(_WORDS)  # every criterion can be written as an option
 
 
 def test_selection_state_round_trip_and_the_kept_candidates_diagnostics() -> None:

@@ -16,7 +16,6 @@ from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscri
 from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
 from lightning_iswbc.estimators.paper import PaperDiscriminator
-from lightning_iswbc.estimators.select import CRITERIA
 
 __all__ = ["REGISTRY", "make_estimator"]
 
@@ -28,8 +27,10 @@ REGISTRY: dict[str, type[RatioEstimator]] = {
     "factorised": FactorisedClassifierRatio,
     "mixture": MixtureActionRatio,
 }
-#: Option words that are values, not numbers.
-_WORDS = ("auto", "forward", "weighted", "r2", "interpolates", "points", *EpisodePooled.STATISTICS, *CRITERIA)
+#: Option words that are values, not numbers (the last three: ``HeldOutSelection``'s criteria,
+#: written out because the selection builds its candidates through this module).
+_WORDS = ("auto", "forward", "weighted", "r2", "interpolates", "points", *EpisodePooled.STATISTICS,
+          "logloss", "brier", "error")
 #: Options of the episode pooling, not of the estimator.
 _POOL_OPTIONS = {"pool_episodes": "strength", "pool_stat": "statistic"}
 
