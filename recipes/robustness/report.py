@@ -238,7 +238,7 @@ def plot(pairs: Sequence[dict[str, Any]], path: str | Path) -> Path | None:
     ax.axvline(0, color="k", lw=0.8)
     ax.set_yticks(y, [p["cell"] for p in pairs])
     ax.invert_yaxis()
-    ax.set_xlabel("default's paired difference, test accuracy points (± SE)")
+    ax.set_xlabel("default's paired difference, points of test accuracy or normalised return (± SE)")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     path = Path(path)
