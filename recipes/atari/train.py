@@ -11,8 +11,9 @@ Reads top to bottom: the config, the network, the LightningModule, the method ta
   stopped), the action as a frozen random projection of its one-hot code, joint schedule,
   clipped weights;
 - ``iswbc_paper_cnn``: the same with a separate CNN discriminator (the paper's Figure 12 ablation);
-- ``iswbc``: the union, weights from the library's default estimator for discrete actions on the
-  flattened frames (``--estimator``), fitted before training;
+- ``iswbc``: the union, weights from the factorised label ratio on the flattened frames (the
+  library's label ratio without its input-shift test and selection; ``--estimator``), fitted
+  before training;
 - ``demodice`` / ``dwbc``: the package's ``DemoDICECallback`` / ``DWBCCallback`` on the
   policy's features (shared backbone), the action as the same random projection;
 - ``oracle`` (noisy expert only): NBCU on the clean buffers, the corrupted checkpoint left out.
@@ -111,8 +112,9 @@ class Config:
     """Extra keyword arguments for DemoDICE's / DWBC's rule (``DemoDICE(...)``, ``DWBC(...)``)."""
     estimator: str = "factorised"
     """``iswbc``: the cross-fitted ratio estimator on the flattened frames, with options as
-    ``make_estimator`` reads them (``factorised@steps=200@rounds=1``); the default is the library's
-    for discrete actions (classifier heads, label-noise channel)."""
+    ``make_estimator`` reads them (``factorised@steps=200@rounds=1``); the default is the
+    factorised label ratio (classifier heads, label-noise channel), with which the tables were
+    measured; ``auto`` would add the held-out selection among it, BC and NBCU."""
 
 
 # --------------------------------------------------------------------------- network
