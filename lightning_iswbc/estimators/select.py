@@ -7,11 +7,11 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torch.utils.data import Dataset
 
-from lightning_iswbc.data import UnionDataset, fetch_batch
-from lightning_iswbc.estimators.base import FitContext, RatioEstimator, encoded_batch, trusted_folds
+from lightning_iswbc.data import UnionDataset
+from lightning_iswbc.estimators.base import FitContext, RatioEstimator, _Subset, encoded_batch, trusted_folds
 from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit, check_common
+from lightning_iswbc.estimators.registry import make_estimator
 
 __all__ = ["BASELINES", "CRITERIA", "HeldOutSelection"]
 
@@ -76,8 +76,6 @@ class HeldOutSelection(RatioEstimator):
             raise ValueError(f"a selection needs at least two different candidates, got {list(candidates)}")
         if criterion not in CRITERIA:
             raise ValueError(f"`criterion` should be one of {', '.join(CRITERIA)}, got {criterion!r}")
-        from lightning_iswbc.estimators.registry import make_estimator
-
         for c in candidates:
             if c in BASELINES:
                 continue
@@ -94,8 +92,6 @@ class HeldOutSelection(RatioEstimator):
         self._inner: dict[str, RatioEstimator] = {}
 
     def fit(self, ctx: FitContext) -> Tensor:
-        from lightning_iswbc.estimators.registry import make_estimator
-
         if ctx.num_classes is None:
             raise ValueError("estimator='select' scores candidates by a classifier of the held-out trusted samples, so "
                              "it needs discrete targets (target_embedding='onehot'); for continuous targets pick an "
@@ -111,7 +107,7 @@ class HeldOutSelection(RatioEstimator):
                 est = self._inner.get(c) or make_estimator(c)
                 self._inner[c] = est
                 log_w = est.fit(ctx).detach().float().cpu()
-            logs.append(log_w.cpu())
+            logs.append(log_w)
         fold, k = self._folds(ctx)
         weights = [ctx.postprocess(lw) for lw in logs]
         per_fold = self._refitted(ctx, fold, k) if self.refit else None
@@ -141,8 +137,6 @@ class HeldOutSelection(RatioEstimator):
     def _refitted(self, ctx: FitContext, fold: Tensor, k: int) -> dict[str, list[Tensor]]:
         """Per estimator candidate, per fold: its post-processed weights on the whole union, fitted
         without the fold's trusted samples (which get weight 0)."""
-        from lightning_iswbc.estimators.registry import make_estimator
-
         out: dict[str, list[Tensor]] = {}
         supp = torch.nonzero(fold == k).reshape(-1)
         for c in self.candidates:
@@ -219,8 +213,6 @@ class HeldOutSelection(RatioEstimator):
                 "inner": {c: e.state_dict() for c, e in self._inner.items()}}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        from lightning_iswbc.estimators.registry import make_estimator
-
         super().load_state_dict(state)
         self.selected_ = state.get("selected")
         self.scores_ = {c: dict(s) for c, s in state.get("scores", {}).items()}
@@ -230,21 +222,16 @@ class HeldOutSelection(RatioEstimator):
             self._inner[c].load_state_dict(inner)
 
 
-class _Rows(Dataset[dict[str, Any]]):
-    """Some rows of a union as a plain dataset (its ``index`` and ``is_expert`` tags dropped), to
-    build a smaller union from."""
+class _Rows(_Subset):
+    """Some rows of a union as a plain dataset: :class:`_Subset` with the union's ``index`` and
+    ``is_expert`` tags dropped, so a smaller union can be built from it."""
 
-    def __init__(self, union: UnionDataset, idx: Tensor) -> None:
-        self.union, self.idx = union, idx
-
-    def __len__(self) -> int:
-        return len(self.idx)
-
-    def _strip(self, sample: dict[str, Any]) -> dict[str, Any]:
+    @staticmethod
+    def _strip(sample: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in sample.items() if k not in ("index", "is_expert")}
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        return self._strip(dict(self.union[int(self.idx[i])]))
+        return self._strip(dict(super().__getitem__(i)))
 
     def __getitems__(self, indices: list[int]) -> dict[str, Any]:
-        return self._strip(fetch_batch(self.union, self.idx[torch.as_tensor(indices, dtype=torch.long)]))
+        return self._strip(super().__getitems__(indices))
