@@ -156,8 +156,12 @@ class Classifier(L.LightningModule):
     def features(self, x: torch.Tensor) -> torch.Tensor:
         return self.net[:4](x)
 
+    def log_prob(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Per-row ``log p(label | pixels)`` (DWBC's discriminator reads it)."""
+        return -nn.functional.cross_entropy(self.net(batch["obs"]), batch["action"], reduction="none")
+
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
-        per_sample = nn.functional.cross_entropy(self.net(batch["obs"]), batch["action"], reduction="none")
+        per_sample = -self.log_prob(batch)
         loss = weighted_mean(per_sample, batch)
         self.log("train/loss", loss, prog_bar=True, batch_size=len(per_sample))
         return loss

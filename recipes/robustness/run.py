@@ -11,8 +11,10 @@ Two kinds of cells:
   label ratio, BC and NBCU), ``iswbc_labels`` (the same with the label ratio, ``"labels"``, so each
   pick can be scored against the candidates' own runs), ``iswbc_paper`` (the same with the paper's
   in-sample discriminator on [pixels, one-hot label], fitted before training) and ``oracle``
-  (trusted + the clean supplementary rows; it alone reads the corruption flags). Both ISW-BC
-  methods post-process their weights alike (capped at ``clip_max``, under ``delta`` dropped).
+  (trusted + the clean supplementary rows; it alone reads the corruption flags), and the baselines
+  ``demodice`` (every row a one-step episode, ``γ = 0``, the union's inputs its initial states) and
+  ``dwbc`` (the classifier's own log-likelihood in its discriminator), both as published otherwise.
+  Both ISW-BC methods post-process their weights alike (capped at ``clip_max``, under ``delta`` dropped).
 - **weight-only** (MuJoCo, ``recipes/robustness/control.py``), where training to a return costs
   too much here: each estimator's weights from ``fit_weights`` and their quality alone (ESS, the
   weight mass on corrupted samples, the clean-vs-corrupted AUC).
@@ -38,19 +40,27 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader
 
-from lightning_iswbc import DiscriminatorCallback, TensorDictDataset, WeightPostprocess, batch_collate, fit_weights, make_union
+from lightning_iswbc import (
+    DemoDICE,
+    DiscriminatorCallback,
+    TensorDictDataset,
+    WeightPostprocess,
+    batch_collate,
+    fit_weights,
+    make_union,
+)
 from lightning_iswbc.estimators import make_estimator
 from recipes.common.cli import CLI, GridOptions
 from recipes.common.grid import Cell, load_runs, run_grid
 from recipes.common.methods import METHODS as ALL_METHODS
-from recipes.common.methods import check_method
+from recipes.common.methods import check_method, make_weighting
 from recipes.common.progress import quiet_lightning
 from recipes.common.results import write_csv, write_markdown
 from recipes.digits.run import Classifier
 from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_paper", "oracle")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_paper", "oracle", "demodice", "dwbc")
 #: Learners of the trained control cells: every method of the recipes' one factory.
 CONTROL_METHODS = ALL_METHODS
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
@@ -66,7 +76,9 @@ class Config:
     Attributes:
         cells: trained digits cells, ``kind[:rate][@n_trusted]`` (``recipes/robustness/corruptions.py``).
         methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_labels (the
-            estimator ``"labels"``, one of the default's candidates on labels), iswbc_paper, oracle.
+            estimator ``"labels"``, one of the default's candidates on labels), iswbc_paper, oracle,
+            demodice (each row a one-step episode: ``done = 1``, ``γ = 0``, the union's inputs its
+            initial states, so ``ν(x)`` divides the input ratio out of the cost network's), dwbc.
         seeds: seeds of the trained cells (the split, the corruption, the networks, the batches).
         steps: classifier gradient steps of every method (the digits recipe's 1500).
         batch_size: classifier batch size (the digits recipe's).
@@ -116,7 +128,7 @@ class Config:
 
 
 #: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
-QUICK = {"cells": ["instance@100", "concentrated:0.6@100", "ood:0.3@100", "covariate@100"], "seeds": [0, 1],
+QUICK = {"cells": ["instance@100", "concentrated:0.6@100", "covariate@100"], "seeds": [0, 1],
          "methods": ["bc", "nbcu", "iswbc", "iswbc_labels", "oracle"],
          "control": ["Hopper-v5:noisy_expert", "Hopper-v5:worse"], "control_estimators": ["auto", "paper", "crossfit"],
          "control_seeds": [0], "control_trained": []}  # fmt: skip
@@ -151,6 +163,19 @@ def _callback(trusted: dict, union: Any, method: str, cfg: Config, seed: int) ->
                                  refresh_every_n_epochs=10 if features else None)  # fmt: skip
 
 
+def _one_step_episodes(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A classification set as DemoDICE's trajectories: every row its own episode, so it starts one
+    (``is_init``) and ends it (``done``; the next state is never read at ``done = 1``)."""
+    ones = torch.ones(len(d["action"]))
+    return {**d, "next_obs": d["obs"], "done": ones, "is_init": ones.bool()}
+
+
+def _baseline(trusted: dict, union: Any, method: str, seed: int) -> Any:
+    """DemoDICE or DWBC on the digits cells, as published but for DemoDICE's one-step episodes (``γ = 0``)."""
+    rule = {"demodice": {"rule": DemoDICE(gamma=0.0)}, "dwbc": {}}[method]
+    return make_weighting(method, trusted, union, target_embedding="onehot", seed=seed, **{method: rule})
+
+
 def _fit_weights(trusted: dict, supp: dict, estimator: str, is_corrupted: torch.Tensor, seed: int) -> torch.Tensor:
     """Weight-only: ``fit_weights``' union weights (trusted first), raw ratios (no clip, no δ)."""
     return fit_weights(trusted, supp, estimator, target_embedding="identity", is_corrupted=is_corrupted, seed=seed).weights
@@ -166,6 +191,11 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
     elif method == "oracle":
         clean = ~d.is_corrupted
         train = TensorDictDataset({k: torch.cat([d.trusted[k], d.supplementary[k][clean]]) for k in d.trusted})
+    elif method in ("demodice", "dwbc"):
+        trusted, supp = (_one_step_episodes(d.trusted), _one_step_episodes(d.supplementary)) if method == "demodice" \
+            else (d.trusted, d.supplementary)  # fmt: skip
+        train = make_union(trusted, supp, is_corrupted=d.is_corrupted)
+        callbacks.append(_baseline(trusted, train, method, seed))
     elif method in ("nbcu", "iswbc", "iswbc_labels", "iswbc_paper"):
         train = make_union(d.trusted, d.supplementary, is_corrupted=d.is_corrupted)
         if method != "nbcu":
@@ -187,10 +217,11 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
     row: dict[str, Any] = {"suite": "trained", "cell": cell, "method": method, "seed": seed,
                            "accuracy": float((w_test * right).sum() / w_test.sum()), "noise_rate": d.noise_rate,
                            "wall_s": round(time.time() - start, 2)}  # fmt: skip
-    if callbacks:
+    if callbacks and callbacks[0].weights is not None:  # DWBC keeps no weight per row
         w = callbacks[0].weights
         is_trusted = torch.arange(len(w)) < len(d.trusted["action"])
         row |= report.weight_quality(w, is_trusted, d.is_corrupted, d.true_ratio)
+    if callbacks and isinstance(callbacks[0], DiscriminatorCallback):
         diag = callbacks[0].estimator.diagnostics
         row["selection"] = {k.removeprefix("disc/"): v for k, v in diag.items()
                             if k.startswith(("disc/select", "disc/labels/input_shift", "disc/input_shift"))}  # fmt: skip

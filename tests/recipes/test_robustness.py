@@ -277,3 +277,21 @@ def test_selection_table_scores_each_pick_against_the_candidates_runs() -> None:
     # a seed without every candidate's run is not scored
     text, lines = selection_table([r for r in rows if (r["method"], r["seed"]) != ("bc", 1)], ["a@1"])
     assert "| a@1 | labels | 1/1 | 0.0 |" in text
+
+
+def test_demodice_and_dwbc_train_on_a_digits_cell_each_row_a_one_step_episode() -> None:
+    import torch
+
+    from recipes.robustness import run
+
+    d = {"obs": torch.rand(3, 64), "action": torch.tensor([0, 1, 2])}
+    ep = run._one_step_episodes(d)
+    assert ep["done"].tolist() == [1.0, 1.0, 1.0] and ep["is_init"].all() and torch.equal(ep["next_obs"], d["obs"])
+    cfg = run.Config(steps=5)
+    dice = run.run_trained("symmetric:0.4@100", "demodice", 0, cfg)
+    dwbc = run.run_trained("symmetric:0.4@100", "dwbc", 0, cfg)
+    assert 0 <= dice["accuracy"] <= 1 and 0 <= dwbc["accuracy"] <= 1
+    assert 0 <= dice["mass_corrupted"] <= 1 and dice["corrupted_share"] == pytest.approx(0.4, abs=0.01)
+    assert "mass_corrupted" not in dwbc and "selection" not in dice  # DWBC keeps no weight per row
+    with pytest.raises(ValueError, match="unknown method"):
+        run.run_trained("symmetric:0.4@100", "demo_dice", 0, cfg)
