@@ -823,19 +823,25 @@ def test_selection_refuses_what_it_cannot_score_fairly() -> None:
     assert set(CRITERIA) <= set(_WORDS)  # every criterion can be written as an option
 
 
-def test_selection_state_round_trip_and_the_kept_candidates_diagnostics() -> None:
+@pytest.mark.parametrize("refit", [True, False])
+def test_selection_state_round_trip_and_the_kept_candidates_diagnostics(refit: bool) -> None:
+    """The kept estimator's diagnostics are the selection's own; with ``refit=False`` the others'
+    (each fitted on everything) are logged under their names, with ``refit=True`` they were not
+    fitted on everything, so there are none."""
     import copy
 
     expert, supp = label_problem(flip=0.5)
     cheap = "factorised@steps=30@rounds=0@hidden_sizes=8@folds=2"
-    a = HeldOutSelection((cheap, "bc", "nbcu"), steps=100, hidden_sizes=(8,), folds=2)
+    a = HeldOutSelection((cheap, "bc", "nbcu"), steps=100, hidden_sizes=(8,), folds=2, refit=refit)
     union = make_union(expert, supp)
     a.fit(FitContext(union, target_embedding="onehot"))
     picked = a.selected_
     assert a.diagnostics[f"disc/selected/{picked}"] == 1.0
-    prefix = "disc/" if picked == cheap else f"disc/{cheap}/"
-    assert any(k.startswith(prefix + "heldout") or k.startswith(prefix) for k in a.diagnostics)
-    b = HeldOutSelection((cheap, "bc", "nbcu"), steps=100, hidden_sizes=(8,), folds=2)
+    own = {k for k in a.diagnostics if not k.startswith(("disc/select/", "disc/selected/", f"disc/{cheap}/"))}
+    others = {k for k in a.diagnostics if k.startswith(f"disc/{cheap}/")}
+    assert bool(own) == (picked == cheap)
+    assert bool(others) == (picked != cheap and not refit)
+    b = HeldOutSelection((cheap, "bc", "nbcu"), steps=100, hidden_sizes=(8,), folds=2, refit=refit)
     b.load_state_dict(copy.deepcopy(a.state_dict()))
     assert (b.selected_, b.scores_) == (a.selected_, a.scores_)
     again = FitContext(union, target_embedding="onehot", seed=1000)
@@ -844,27 +850,38 @@ def test_selection_state_round_trip_and_the_kept_candidates_diagnostics() -> Non
 
 def test_selection_refit_fits_each_estimator_candidate_without_each_folds_trusted_samples(
         monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
-    """``refit=True``: one fit on everything (the weights returned) and one per fold on the union
-    without that fold's trusted samples, so no candidate has seen what it is scored on."""
+    """``refit=True`` (the default): one fit per fold on the union without that fold's trusted
+    samples, so no candidate has seen what it is scored on, then one on everything only for the
+    candidate kept. ``refit=False``: one fit on everything, scored by its weights."""
     from lightning_iswbc.estimators import REGISTRY, RatioEstimator
 
     seen: list[tuple[int, int]] = []
+    log_supp = {"value": -30.0}  # the candidate's log-ratio on supplementary samples (0 on trusted ones)
 
     class Counting(RatioEstimator):
         name = "counting"
 
         def fit(self, ctx: FitContext) -> torch.Tensor:
             seen.append((len(ctx.union), int(ctx.union.is_expert.sum())))
-            return torch.where(ctx.union.is_expert, 0.0, -0.1)
+            return torch.where(ctx.union.is_expert, 0.0, log_supp["value"])
 
     monkeypatch.setitem(REGISTRY, "counting", Counting)
-    expert, supp = label_problem(n_e=12, n_s=60)
+    expert, supp = label_problem(n_e=12, n_s=60, flip=1.0)  # every supplementary label wrong: BC-like wins
     union = make_union(expert, supp)
-    est = HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3, refit=True)
-    est.fit(FitContext(union, target_embedding="onehot"))
-    assert seen == [(72, 12), (68, 8), (68, 8), (68, 8)]
+    assert HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3).refit
+    est = HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3)
+    w = est.fit(FitContext(union, target_embedding="onehot"))
+    assert est.selected_ == "counting" and seen == [(68, 8)] * 3 + [(72, 12)]
+    assert float(w[12:].max()) == -30.0
     seen.clear()
-    HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3).fit(FitContext(union, target_embedding="onehot"))
+    log_supp["value"] = 0.0  # now NBCU-like, against BC: not kept, so never fitted on everything
+    est = HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3)
+    est.fit(FitContext(union, target_embedding="onehot"))
+    assert est.selected_ == "bc" and seen == [(68, 8)] * 3
+    assert not any(k.startswith("disc/counting/") for k in est.diagnostics)
+    seen.clear()
+    HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3, refit=False).fit(
+        FitContext(union, target_embedding="onehot"))  # fmt: skip
     assert seen == [(72, 12)]
 
 

@@ -40,13 +40,16 @@ class HeldOutSelection(RatioEstimator):
     ``"bc"`` and ``"nbcu"`` compete too, so the selection falls back to either where the
     estimators' weights train a worse classifier than the trusted samples alone or the whole union.
 
-    By default each candidate is fitted once, on all the data: the held-out trusted samples are out
-    of the criterion's classifiers but not out of the candidates' fits. A cross-fitted candidate
-    weights every sample by a model that never saw it, but its heads have seen the held-out trusted
-    samples of the other folds, which favours it where the trusted set is small; an in-sample
-    candidate (``"paper"``) would have seen the very samples it is scored on, so it is refused.
-    ``refit=True`` fits every estimator candidate again for each fold without that fold's trusted
-    samples (``folds`` more fits each), so nothing it is scored on has been seen.
+    By default (``refit=True``) every estimator candidate is fitted once per fold, without that
+    fold's trusted samples, so nothing it is scored on has been seen; only the kept candidate is then
+    fitted on everything, for the weights returned. That costs ``folds`` fits per estimator
+    candidate, plus one. With ``refit=False`` each candidate is fitted once, on all the data, and
+    scored by those weights: the held-out trusted samples are out of the criterion's classifiers but
+    not out of the candidates' fits. A cross-fitted candidate weights every sample by a model that
+    never saw it, but its heads have seen the held-out trusted samples of the other folds, which
+    favours it where the trusted set is small (a few dozen samples: ``docs/decisions.md``). An
+    in-sample candidate (``"paper"``) would have seen the very samples it is scored on, so it is
+    refused either way.
 
     For discrete targets (labels, discrete actions) only: the criterion is a classifier's. With one
     trusted trajectory in control, no held-out criterion tried agreed with returns
@@ -57,7 +60,8 @@ class HeldOutSelection(RatioEstimator):
         criterion: what ranks them (:data:`CRITERIA`); all three are logged.
         folds: folds of the trusted samples.
         steps, batch_size, hidden_sizes, lr: the criterion's classifiers (Adam).
-        refit: fit the estimator candidates once per fold, the fold's trusted samples left out.
+        refit: score the estimator candidates by fits without each fold's trusted samples (``False``:
+            by one fit on everything, ``folds`` times cheaper, but leaky on small trusted sets).
 
     Example:
         >>> HeldOutSelection(candidates=("nbcu", "crossfit")).name
@@ -68,7 +72,7 @@ class HeldOutSelection(RatioEstimator):
 
     def __init__(self, candidates: Sequence[str] = ("labels", "bc", "nbcu"), criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
-                 lr: float = 1e-3, refit: bool = False) -> None:  # fmt: skip
+                 lr: float = 1e-3, refit: bool = True) -> None:  # fmt: skip
         super().__init__()
         check_common(folds, steps, batch_size)
         candidates = tuple(candidates)
@@ -96,33 +100,46 @@ class HeldOutSelection(RatioEstimator):
             raise ValueError("estimator='select' scores candidates by a classifier of the held-out trusted samples, so "
                              "it needs discrete targets (target_embedding='onehot'); for continuous targets pick an "
                              "estimator (README, 'Which estimator')")  # fmt: skip
-        is_e = ctx.union.is_expert
-        logs: list[Tensor] = []
-        for c in self.candidates:
-            if c == "bc":
-                log_w = torch.where(is_e, 0.0, _NONE)
-            elif c == "nbcu":
-                log_w = torch.zeros(len(is_e))
-            else:
-                est = self._inner.get(c) or make_estimator(c)
-                self._inner[c] = est
-                log_w = est.fit(ctx).detach().float().cpu()
-            logs.append(log_w)
         fold, k = self._folds(ctx)
-        weights = [ctx.postprocess(lw) for lw in logs]
-        per_fold = self._refitted(ctx, fold, k) if self.refit else None
-        self.scores_ = self._scores(ctx, weights, fold, k, per_fold)
-        ranked = [s[self.criterion] for s in self.scores_.values()]
-        best = min(range(len(ranked)), key=lambda i: (ranked[i], i))
+        fitted: list[str] = []  # the estimator candidates fitted on everything in this call
+        if self.refit:  # scored by the per-fold fits; only the kept candidate is fitted on everything
+            per_fold = self._refitted(ctx, fold, k)
+            self.scores_ = self._scores(ctx, [per_fold.get(c) or [ctx.postprocess(self._fit_one(ctx, c, fitted))] * k
+                                              for c in self.candidates], fold, k)  # fmt: skip
+            best = self._best()
+            log_w = self._fit_one(ctx, self.candidates[best], fitted)
+        else:
+            logs = [self._fit_one(ctx, c, fitted) for c in self.candidates]
+            self.scores_ = self._scores(ctx, [[ctx.postprocess(lw)] * k for lw in logs], fold, k)
+            best = self._best()
+            log_w = logs[best]
         self.selected_ = self.candidates[best]
         inner = self._inner.get(self.selected_)
-        others = {f"disc/{c}/{k.removeprefix('disc/')}": v for c, e in self._inner.items() if c != self.selected_
-                  for k, v in e.diagnostics.items()}  # fmt: skip
+        others = {f"disc/{c}/{k.removeprefix('disc/')}": v for c in fitted if c != self.selected_
+                  for k, v in self._inner[c].diagnostics.items()}  # fmt: skip
         self.diagnostics = {**(inner.diagnostics if inner is not None else {}), **others,
                             **{f"disc/select/{c}/{k}": v for c, s in self.scores_.items() for k, v in s.items()},
                             f"disc/selected/{self.selected_}": 1.0}  # fmt: skip
         self._fits += 1
-        return logs[best].to(ctx.device)
+        return log_w.to(ctx.device)
+
+    def _fit_one(self, ctx: FitContext, c: str, fitted: list[str]) -> Tensor:
+        """Candidate ``c``'s log-ratio on the whole union, fitted on all of it (an estimator's name
+        is added to ``fitted``)."""
+        is_e = ctx.union.is_expert
+        if c == "bc":
+            return torch.where(is_e, 0.0, _NONE)
+        if c == "nbcu":
+            return torch.zeros(len(is_e))
+        est = self._inner.get(c) or make_estimator(c)
+        self._inner[c] = est
+        fitted.append(c)
+        return est.fit(ctx).detach().float().cpu()
+
+    def _best(self) -> int:
+        """The candidate with the lowest score by the criterion; ties go to the earlier one."""
+        ranked = [s[self.criterion] for s in self.scores_.values()]
+        return min(range(len(ranked)), key=lambda i: (ranked[i], i))
 
     def _folds(self, ctx: FitContext) -> tuple[Tensor, int]:
         """Folds 0..k-1 split the trusted samples; the supplementary ones are in fold k, which no
@@ -156,18 +173,16 @@ class HeldOutSelection(RatioEstimator):
                 out[c].append(w)
         return out
 
-    def _scores(self, ctx: FitContext, weights: list[Tensor], fold: Tensor, k: int,
-                per_fold: dict[str, list[Tensor]] | None = None) -> dict[str, dict[str, float]]:
-        """Every candidate's mean held-out trusted score, per criterion (``per_fold``: the refitted
-        candidates' weights, one per fold, instead of ``weights``)."""
+    def _scores(self, ctx: FitContext, fold_w: list[list[Tensor]], fold: Tensor, k: int) -> dict[str, dict[str, float]]:
+        """Every candidate's mean held-out trusted score, per criterion; ``fold_w``: per candidate,
+        the post-processed weights that fold ``f``'s classifier draws by, one per fold (one tensor
+        repeated where the candidate was fitted once)."""
         assert ctx.num_classes is not None
         n_c, is_e = ctx.num_classes, ctx.union.is_expert
         n_e = int(is_e.sum())
         split = FoldSplit.from_assignment(fold, k + 1)
-        per_fold = per_fold or {}
         # A candidate that leaves no weight outside some fold (every weight under δ, say) trains no
         # classifier there: it scores +inf, and its members draw uniformly so the others train as usual.
-        fold_w = [per_fold.get(c) or [w] * k for c, w in zip(self.candidates, weights)]
         usable = [bool(all(ws[f][(fold != f) & (ws[f] > 0)].numel() for f in range(k))) for ws in fold_w]
         fold_w = [ws if ok else [torch.ones(len(fold))] * k for ws, ok in zip(fold_w, usable)]
         shared = [all(w is ws[0] for w in ws) for ws in fold_w]
