@@ -883,6 +883,12 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
     HeldOutSelection(("counting", "nbcu"), steps=30, hidden_sizes=(8,), folds=3, refit=False).fit(
         FitContext(union, target_embedding="onehot"))  # fmt: skip
     assert seen == [(72, 12)]
+    seen.clear()  # a bound on the supplementary samples the per-fold fits see
+    HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, refit_supplementary=25).fit(
+        FitContext(union, target_embedding="onehot"))  # fmt: skip
+    assert seen == [(33, 8)] * 3
+    with pytest.raises(ValueError, match="`refit_supplementary` should be a positive count or None"):
+        HeldOutSelection(("counting", "bc"), refit_supplementary=0)
 
 
 def test_crossfit_early_stopping_with_folds_that_hold_no_trusted_sample() -> None:

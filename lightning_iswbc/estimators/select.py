@@ -43,7 +43,9 @@ class HeldOutSelection(RatioEstimator):
     By default (``refit=True``) every estimator candidate is fitted once per fold, without that
     fold's trusted samples, so nothing it is scored on has been seen; only the kept candidate is then
     fitted on everything, for the weights returned. That costs ``folds`` fits per estimator
-    candidate, plus one. With ``refit=False`` each candidate is fitted once, on all the data, and
+    candidate, plus one; on large unions the per-fold fits see at most ``refit_supplementary``
+    supplementary samples (one uniform draw, shared by every fold and candidate, whose weights are
+    0 elsewhere in the criterion's draws), a bound on cost, not a tuned value. With ``refit=False`` each candidate is fitted once, on all the data, and
     scored by those weights: the held-out trusted samples are out of the criterion's classifiers but
     not out of the candidates' fits. A cross-fitted candidate weights every sample by a model that
     never saw it, but its heads have seen the held-out trusted samples of the other folds, which
@@ -62,6 +64,8 @@ class HeldOutSelection(RatioEstimator):
         steps, batch_size, hidden_sizes, lr: the criterion's classifiers (Adam).
         refit: score the estimator candidates by fits without each fold's trusted samples (``False``:
             by one fit on everything, ``folds`` times cheaper, but leaky on small trusted sets).
+        refit_supplementary: at most this many supplementary samples in the per-fold fits (``None``:
+            all of them).
 
     Example:
         >>> HeldOutSelection(candidates=("nbcu", "crossfit")).name
@@ -72,7 +76,7 @@ class HeldOutSelection(RatioEstimator):
 
     def __init__(self, candidates: Sequence[str] = ("labels", "bc", "nbcu"), criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
-                 lr: float = 1e-3, refit: bool = True) -> None:  # fmt: skip
+                 lr: float = 1e-3, refit: bool = True, refit_supplementary: int | None = 100_000) -> None:  # fmt: skip
         super().__init__()
         check_common(folds, steps, batch_size)
         candidates = tuple(candidates)
@@ -90,7 +94,9 @@ class HeldOutSelection(RatioEstimator):
                                  "cross-fitted estimator ('crossfit', 'factorised', 'labels') or 'bc'/'nbcu'")  # fmt: skip
         self.candidates, self.criterion, self.folds = candidates, criterion, folds
         self.steps, self.batch_size, self.hidden_sizes, self.lr = steps, batch_size, tuple(hidden_sizes), lr
-        self.refit = refit
+        if refit_supplementary is not None and refit_supplementary < 1:
+            raise ValueError(f"`refit_supplementary` should be a positive count or None (all), got {refit_supplementary}")
+        self.refit, self.refit_supplementary = refit, refit_supplementary
         self.selected_: str | None = None
         self.scores_: dict[str, dict[str, float]] = {}
         self._inner: dict[str, RatioEstimator] = {}
@@ -153,9 +159,14 @@ class HeldOutSelection(RatioEstimator):
 
     def _refitted(self, ctx: FitContext, fold: Tensor, k: int) -> dict[str, list[Tensor]]:
         """Per estimator candidate, per fold: its post-processed weights on the whole union, fitted
-        without the fold's trusted samples (which get weight 0)."""
+        without the fold's trusted samples (which get weight 0, as do the supplementary samples
+        beyond ``refit_supplementary``)."""
         out: dict[str, list[Tensor]] = {}
         supp = torch.nonzero(fold == k).reshape(-1)
+        cap = self.refit_supplementary
+        if cap is not None and len(supp) > cap:
+            g = torch.Generator().manual_seed(ctx.seed + 7919 * (self._fits + 53))
+            supp = supp[torch.randperm(len(supp), generator=g)[:cap]].sort().values
         for c in self.candidates:
             if c in BASELINES:
                 continue
