@@ -45,13 +45,13 @@ class HeldOutSelection(RatioEstimator):
     fitted on everything, for the weights returned. That costs ``folds`` fits per estimator
     candidate, plus one; on large unions the per-fold fits see at most ``refit_supplementary``
     supplementary samples (one uniform draw, shared by every fold and candidate, whose weights are
-    0 elsewhere in the criterion's draws), a bound on cost, not a tuned value. With ``refit=False`` each candidate is fitted once, on all the data, and
-    scored by those weights: the held-out trusted samples are out of the criterion's classifiers but
-    not out of the candidates' fits. A cross-fitted candidate weights every sample by a model that
-    never saw it, but its heads have seen the held-out trusted samples of the other folds, which
-    favours it where the trusted set is small (a few dozen samples: ``docs/decisions.md``). An
-    in-sample candidate (``"paper"``) would have seen the very samples it is scored on, so it is
-    refused either way.
+    0 elsewhere in the criterion's draws), a bound on cost, not a tuned value. With
+    ``refit=False`` each candidate is fitted once, on all the data, and scored by those weights: the
+    held-out trusted samples are out of the criterion's classifiers but not out of the candidates'
+    fits. A cross-fitted candidate weights every sample by a model that never saw it, but its heads
+    have seen the held-out trusted samples of the other folds, which favours it where the trusted
+    set is small (a few dozen samples: ``docs/decisions.md``). An in-sample candidate (``"paper"``)
+    would have seen the very samples it is scored on, so it is refused either way.
 
     For discrete targets (labels, discrete actions) only: the criterion is a classifier's. With one
     trusted trajectory in control, no held-out criterion tried agreed with returns

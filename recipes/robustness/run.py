@@ -172,8 +172,8 @@ def _one_step_episodes(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 def _baseline(trusted: dict, union: Any, method: str, seed: int) -> Any:
     """DemoDICE or DWBC on the digits cells, as published but for DemoDICE's one-step episodes (``γ = 0``)."""
-    rule = {"demodice": {"rule": DemoDICE(gamma=0.0)}, "dwbc": {}}[method]
-    return make_weighting(method, trusted, union, target_embedding="onehot", seed=seed, **{method: rule})
+    options = {"demodice": {"rule": DemoDICE(gamma=0.0)}} if method == "demodice" else {}
+    return make_weighting(method, trusted, union, target_embedding="onehot", seed=seed, **options)
 
 
 def _fit_weights(trusted: dict, supp: dict, estimator: str, is_corrupted: torch.Tensor, seed: int) -> torch.Tensor:
@@ -191,15 +191,15 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
     elif method == "oracle":
         clean = ~d.is_corrupted
         train = TensorDictDataset({k: torch.cat([d.trusted[k], d.supplementary[k][clean]]) for k in d.trusted})
-    elif method in ("demodice", "dwbc"):
-        trusted, supp = (_one_step_episodes(d.trusted), _one_step_episodes(d.supplementary)) if method == "demodice" \
-            else (d.trusted, d.supplementary)  # fmt: skip
+    elif method in METHODS:  # the others train on the union
+        trusted, supp = d.trusted, d.supplementary
+        if method == "demodice":
+            trusted, supp = _one_step_episodes(trusted), _one_step_episodes(supp)
         train = make_union(trusted, supp, is_corrupted=d.is_corrupted)
-        callbacks.append(_baseline(trusted, train, method, seed))
-    elif method in ("nbcu", "iswbc", "iswbc_labels", "iswbc_paper"):
-        train = make_union(d.trusted, d.supplementary, is_corrupted=d.is_corrupted)
-        if method != "nbcu":
-            callbacks.append(_callback(d.trusted, train, method, cfg, seed))
+        if method in ("demodice", "dwbc"):
+            callbacks.append(_baseline(trusted, train, method, seed))
+        elif method != "nbcu":
+            callbacks.append(_callback(trusted, train, method, cfg, seed))
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     L.seed_everything(seed, verbose=False)
