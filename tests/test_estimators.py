@@ -56,6 +56,29 @@ def test_fold_split_is_balanced_and_draws_only_outside_the_fold() -> None:
     assert float(torch.corrcoef(torch.stack([counts[allowed], expected[allowed]]))[0, 1]) > 0.9
 
 
+def test_fold_split_keeps_the_sums_of_as_many_weight_tensors_as_it_is_told(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fit drawing by six tensors at every step (the selection with ``refit=True``) computes each
+    cumulative sum once when ``cache_size`` covers them, and again at every round when it does not."""
+    calls = {"n": 0}
+    real = torch.cumsum
+
+    def counting(*args: object, **kwargs: object) -> torch.Tensor:
+        calls["n"] += 1
+        return real(*args, **kwargs)
+
+    fold = torch.arange(60) % 3
+    ws = [torch.rand(60, generator=torch.Generator().manual_seed(i)) + 0.1 for i in range(6)]
+    for size, expected in ((6, 6), (4, 18)):
+        split = FoldSplit.from_assignment(fold, 3, cache_size=size)
+        monkeypatch.setattr(torch, "cumsum", counting)
+        calls["n"] = 0
+        for _ in range(3):
+            for w in ws:
+                split.draw_outside(torch.tensor([0, 1]), 4, w, torch.Generator().manual_seed(0))
+        monkeypatch.setattr(torch, "cumsum", real)
+        assert calls["n"] == expected, size
+
+
 def test_fold_split_errors_name_the_fix() -> None:
     with pytest.raises(ValueError, match="`folds` >= 2"):
         FoldSplit(10, folds=1, seed=0)

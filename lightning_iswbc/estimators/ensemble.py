@@ -67,7 +67,8 @@ class FoldSplit:
 
     Draws for member ``k`` come from every sample *not* in fold ``k``, with probability
     proportional to a per-sample weight, by inverse CDF over one cumulative sum (memory
-    ``O(n)``, any ``n``).
+    ``O(n)``, any ``n``). The sums of the last ``cache_size`` weight tensors drawn by are kept
+    (``8 n`` bytes each): a fit that draws by more distinct tensors per step should raise it.
 
     Example:
         >>> split = FoldSplit(10, folds=5, seed=0)
@@ -89,9 +90,10 @@ class FoldSplit:
         counts = torch.bincount(self.fold, minlength=folds)
         self.starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
         self._cache: list[tuple[Tensor, Tensor]] = []
+        self.cache_size = 4
 
     @classmethod
-    def from_assignment(cls, fold: Tensor, folds: int) -> FoldSplit:
+    def from_assignment(cls, fold: Tensor, folds: int, cache_size: int = 4) -> FoldSplit:
         """A split with a given assignment (``fold[i]`` in ``0..folds-1``; a fold may be empty)."""
         self = cls.__new__(cls)
         self.n, self.folds = len(fold), folds
@@ -102,6 +104,7 @@ class FoldSplit:
         counts = torch.bincount(self.fold, minlength=folds)
         self.starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
         self._cache = []
+        self.cache_size = cache_size
         return self
 
     def _cumsum(self, weights: Tensor) -> Tensor:
@@ -111,7 +114,7 @@ class FoldSplit:
             if w is weights:
                 return cum0
         cum0 = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(weights.double()[self.order], 0)])
-        self._cache = [(weights, cum0), *self._cache[:3]]
+        self._cache = [(weights, cum0), *self._cache[: self.cache_size - 1]]
         return cum0
 
     def draw_outside(self, members_fold: Tensor, count: int, weights: Tensor, g: torch.Generator) -> Tensor:

@@ -191,12 +191,13 @@ class HeldOutSelection(RatioEstimator):
         assert ctx.num_classes is not None
         n_c, is_e = ctx.num_classes, ctx.union.is_expert
         n_e = int(is_e.sum())
-        split = FoldSplit.from_assignment(fold, k + 1)
         # A candidate that leaves no weight outside some fold (every weight under δ, say) trains no
         # classifier there: it scores +inf, and its members draw uniformly so the others train as usual.
         usable = [bool(all(ws[f][(fold != f) & (ws[f] > 0)].numel() for f in range(k))) for ws in fold_w]
         fold_w = [ws if ok else [torch.ones(len(fold))] * k for ws, ok in zip(fold_w, usable)]
         shared = [all(w is ws[0] for w in ws) for ws in fold_w]
+        # Every step draws by each distinct tensor once: keep all their sums, not recompute them.
+        split = FoldSplit.from_assignment(fold, k + 1, cache_size=len({id(w) for ws in fold_w for w in ws}))
         x0, _ = encoded_batch(ctx, torch.zeros(1, 1, dtype=torch.long))
         members = len(self.candidates) * k
         with torch.random.fork_rng(devices=[]):
