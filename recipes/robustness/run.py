@@ -128,7 +128,7 @@ class Config:
 
 
 #: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
-QUICK = {"cells": ["instance@100", "concentrated:0.6@100", "covariate@100"], "seeds": [0, 1],
+QUICK = {"cells": ["instance@100", "concentrated:0.6@100"], "seeds": [0, 1],
          "methods": ["bc", "nbcu", "iswbc", "iswbc_labels", "oracle"],
          "control": ["Hopper-v5:noisy_expert", "Hopper-v5:worse"], "control_estimators": ["auto", "paper", "crossfit"],
          "control_seeds": [0], "control_trained": []}  # fmt: skip
