@@ -96,7 +96,7 @@ def paired_rows(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> list[di
     groups = group([{**r, "acc": points(r)} for r in rows], ("cell",))
     for cell in cells:
         sel = groups.get((cell,), [])
-        methods = {r["method"] for r in sel}
+        methods = sorted({r["method"] for r in sel})  # sorted: a tie goes to the same method on every run
         if DEFAULT not in methods:
             continue
         means = {m: _mean([r for r in sel if r["method"] == m], "acc") for m in methods}
@@ -238,7 +238,7 @@ def plot(pairs: Sequence[dict[str, Any]], path: str | Path) -> Path | None:
     ax.axvline(0, color="k", lw=0.8)
     ax.set_yticks(y, [p["cell"] for p in pairs])
     ax.invert_yaxis()
-    ax.set_xlabel("default's paired difference, points of test accuracy or normalised return (± SE)")
+    ax.set_xlabel("default's paired difference (± SE), points of\ntest accuracy or normalised return")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     path = Path(path)

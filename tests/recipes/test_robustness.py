@@ -295,3 +295,15 @@ def test_demodice_and_dwbc_train_on_a_digits_cell_each_row_a_one_step_episode() 
     assert "mass_corrupted" not in dwbc and "selection" not in dice  # DWBC keeps no weight per row
     with pytest.raises(ValueError, match="unknown method"):
         run.run_trained("symmetric:0.4@100", "demo_dice", 0, cfg)
+
+
+def test_paired_rows_break_a_tie_the_same_way_whatever_the_order_of_the_runs() -> None:
+    """Two methods level on a cell: the default is paired with the same one (the first by name),
+    however the run files were listed."""
+    from recipes.robustness.report import paired_rows
+
+    rows = [{"cell": "a@1", "method": m, "seed": s, "accuracy": acc}
+            for s in (0, 1) for m, acc in (("iswbc", 0.9), ("iswbc_labels", 0.95), ("bc", 0.95), ("nbcu", 0.5))]  # fmt: skip
+    for order in (rows, rows[::-1]):
+        (row,) = paired_rows(order, ["a@1"])
+        assert (row["best_vs"], row["base_vs"]) == ("bc", "bc")
