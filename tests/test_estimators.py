@@ -912,6 +912,8 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
     assert seen == [(33, 8)] * 3
     with pytest.raises(ValueError, match="`refit_supplementary` should be a positive count or None"):
         HeldOutSelection(("counting", "bc"), refit_supplementary=0)
+    with pytest.raises(ValueError, match="which refit=False does not make"):
+        HeldOutSelection(("counting", "bc"), refit=False, refit_supplementary=25)
 
 
 def test_crossfit_early_stopping_with_folds_that_hold_no_trusted_sample() -> None:

@@ -13,13 +13,15 @@ from lightning_iswbc.estimators.base import FitContext, RatioEstimator, _Subset,
 from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit, check_common
 from lightning_iswbc.estimators.registry import make_estimator
 
-__all__ = ["BASELINES", "CRITERIA", "HeldOutSelection"]
+__all__ = ["BASELINES", "CRITERIA", "REFIT_SUPPLEMENTARY", "HeldOutSelection"]
 
 #: Candidates that are not estimators: BC (weight 1 on the trusted samples, 0 elsewhere) and NBCU
 #: (weight 1 everywhere).
 BASELINES = ("bc", "nbcu")
 #: Held-out scores a selection can rank by (lower is better): log-loss, Brier score, error rate.
 CRITERIA = ("logloss", "brier", "error")
+#: At most this many supplementary samples in each per-fold refit (``refit=True``): a bound on cost.
+REFIT_SUPPLEMENTARY = 100_000
 #: The log-ratio BC gives supplementary samples (a weight of e⁻³⁰: none, but finite).
 _NONE = -30.0
 
@@ -65,7 +67,7 @@ class HeldOutSelection(RatioEstimator):
         refit: score the estimator candidates by fits without each fold's trusted samples (``False``:
             by one fit on everything, ``folds`` times cheaper, but leaky on small trusted sets).
         refit_supplementary: at most this many supplementary samples in the per-fold fits (``None``:
-            all of them).
+            all of them); only with ``refit=True``.
 
     Example:
         >>> HeldOutSelection(candidates=("nbcu", "crossfit")).name
@@ -76,7 +78,8 @@ class HeldOutSelection(RatioEstimator):
 
     def __init__(self, candidates: Sequence[str] = ("labels", "bc", "nbcu"), criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
-                 lr: float = 1e-3, refit: bool = True, refit_supplementary: int | None = 100_000) -> None:  # fmt: skip
+                 lr: float = 1e-3, refit: bool = True,
+                 refit_supplementary: int | None = REFIT_SUPPLEMENTARY) -> None:  # fmt: skip
         super().__init__()
         check_common(folds, steps, batch_size)
         candidates = tuple(candidates)
@@ -96,6 +99,9 @@ class HeldOutSelection(RatioEstimator):
         self.steps, self.batch_size, self.hidden_sizes, self.lr = steps, batch_size, tuple(hidden_sizes), lr
         if refit_supplementary is not None and refit_supplementary < 1:
             raise ValueError(f"`refit_supplementary` should be a positive count or None (all), got {refit_supplementary}")
+        if not refit and refit_supplementary not in (None, REFIT_SUPPLEMENTARY):
+            raise ValueError("`refit_supplementary` bounds the per-fold refits, which refit=False does not make: "
+                             "drop it or set refit=True")  # fmt: skip
         self.refit, self.refit_supplementary = refit, refit_supplementary
         self.selected_: str | None = None
         self.scores_: dict[str, dict[str, float]] = {}
