@@ -1,7 +1,7 @@
 """Weights without Lightning: ``fit_weights`` on plain tensors, for a table or a replay buffer.
 
 100 trusted samples and 1000 supplementary ones of which half have flipped labels; one call fits
-the library's default estimator and returns every sample's weight, with no Trainer and no module.
+the label ratio (``"labels"``) and returns every sample's weight, with no Trainer and no module.
 Run: ``python examples/weights_only.py``.
 """
 
@@ -22,7 +22,8 @@ if __name__ == "__main__":
     g = torch.Generator().manual_seed(0)
     (trusted, _), (noisy, flipped) = make_data(100, 0.0, g), make_data(1000, 0.5, g)
 
-    result = fit_weights(trusted, noisy, target_embedding="onehot", is_corrupted=flipped)  # arrays in, weights out
+    # "labels": the label ratio; the default "auto" may keep BC or NBCU instead (here BC: 100 trusted suffice)
+    result = fit_weights(trusted, noisy, "labels", target_embedding="onehot", is_corrupted=flipped)  # arrays in, weights out
     w = result.supplementary  # one weight per supplementary sample, in its order
 
     keep = w > 0.5
