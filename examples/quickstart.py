@@ -40,7 +40,7 @@ if __name__ == "__main__":
 
     # The five lines: the union, the callback, the Trainer, fit.
     union = make_union(trusted, noisy, is_corrupted=flipped)  # is_corrupted: diagnostics only
-    # "labels": the label ratio; the default "auto" may keep BC or NBCU instead (here BC: 100 trusted suffice)
+    # "labels": the label ratio; the default "auto" may keep BC or NBCU instead (on this data: BC)
     isw = DiscriminatorCallback(trusted, union, "labels", target_embedding="onehot")
     trainer = L.Trainer(max_epochs=30, callbacks=[isw], logger=False, enable_checkpointing=False)
     model = Classifier()

@@ -22,7 +22,7 @@ if __name__ == "__main__":
     g = torch.Generator().manual_seed(0)
     (trusted, _), (noisy, flipped) = make_data(100, 0.0, g), make_data(1000, 0.5, g)
 
-    # "labels": the label ratio; the default "auto" may keep BC or NBCU instead (here BC: 100 trusted suffice)
+    # "labels": the label ratio; the default "auto" may keep BC or NBCU instead (on this data: BC)
     result = fit_weights(trusted, noisy, "labels", target_embedding="onehot", is_corrupted=flipped)  # arrays in, weights out
     w = result.supplementary  # one weight per supplementary sample, in its order
 
