@@ -12,7 +12,7 @@ One module per family, each readable top to bottom:
 - :mod:`~lightning_iswbc.estimators.factorised`: classifier heads and the label-noise channel
   (``"factorised"``);
 - :mod:`~lightning_iswbc.estimators.mixture`: the action-noise mixture (``"mixture"``);
-- :mod:`~lightning_iswbc.estimators.compose`: products and episode pooling;
+- :mod:`~lightning_iswbc.estimators.compose`: products, episode pooling, mixtures with NBCU;
 - :mod:`~lightning_iswbc.estimators.select`: the held-out selection among weightings (``"select"``);
 - :mod:`~lightning_iswbc.estimators.auto`: the default (``"auto"``) and the label ratio with its
   input-shift test (``"labels"``);
@@ -28,7 +28,7 @@ from lightning_iswbc.estimators.auto import (
     LabelRatio,
 )
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator
-from lightning_iswbc.estimators.compose import EpisodePooled, ProductRatio
+from lightning_iswbc.estimators.compose import DefensiveMixture, EpisodePooled, ProductRatio
 from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscriminator
 from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit
 from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
@@ -56,6 +56,7 @@ __all__ = [
     "AutoEstimator",
     "ConditionalRatio",
     "CrossFitDiscriminator",
+    "DefensiveMixture",
     "EnsembleMLP",
     "EpisodePooled",
     "FactorisedClassifierRatio",

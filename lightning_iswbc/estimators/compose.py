@@ -1,7 +1,8 @@
-"""Estimators made of estimators: weights multiplied, weights pooled over episodes."""
+"""Estimators made of estimators: weights multiplied, pooled over episodes, mixed with NBCU's."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -10,7 +11,7 @@ from torch import Tensor
 from lightning_iswbc.data import fetch_batch, read_field
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator
 
-__all__ = ["EpisodePooled", "ProductRatio"]
+__all__ = ["DefensiveMixture", "EpisodePooled", "ProductRatio"]
 
 
 class ProductRatio(RatioEstimator):
@@ -209,3 +210,56 @@ class EpisodePooled(RatioEstimator):
         self.inner.load_state_dict(state.get("inner", {}))
 
 
+
+
+class DefensiveMixture(RatioEstimator):
+    """Another estimator's weights mixed with NBCU's: ``w ← (1 − s) · w + s``.
+
+    ``(1 − s) · d_E/d_U + s`` is the exact ratio ``((1 − s) d_E + s d_U) / d_U``: importance weights
+    towards a target that is ``s`` union and ``1 − s`` trusted, so no weight falls below ``s`` and
+    rows the inner estimator wrongly calls corrupted keep a share (defensive importance sampling,
+    Hesterberg 1995). For ratios fitted on very few trusted samples, whose mistakes drop whole
+    groups of clean rows. With a threshold ``δ ≤ s`` in the post-processing nothing is dropped.
+    ``s = 0.5`` (halfway) is the one share measured, not a tuned value (``docs/decisions.md``).
+
+    Args:
+        inner: the estimator whose weights are mixed.
+        share: ``s`` in ``(0, 1)``, NBCU's share of the mixture (option ``defensive=s``).
+
+    Example:
+        >>> from lightning_iswbc.estimators import make_estimator
+        >>> make_estimator("factorised@defensive=0.5").name
+        'factorised+nbcu'
+        >>> DefensiveMixture.mix(torch.tensor([0.0, -30.0]), 0.5).exp()
+        tensor([1.0000, 0.5000])
+    """
+
+    def __init__(self, inner: RatioEstimator, share: float = 0.5) -> None:
+        super().__init__()
+        if not isinstance(inner, RatioEstimator):
+            raise ValueError(f"DefensiveMixture mixes a RatioEstimator's weights with NBCU's, got {inner!r}")
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 < share < 1.0:
+            raise ValueError(f"`share` (defensive) is NBCU's share of the mixture, in (0, 1); got {share!r}")
+        self.inner, self.share = inner, float(share)
+        self.name = f"{inner.name}+nbcu"
+
+    @staticmethod
+    def mix(log_w: Tensor, share: float) -> Tensor:
+        """``log((1 − s) · exp(log_w) + s)``, computed stably."""
+        return torch.logaddexp(log_w + math.log1p(-share), torch.full_like(log_w, math.log(share)))
+
+    def clone(self) -> DefensiveMixture:
+        return DefensiveMixture(self.inner.clone(), self.share)
+
+    def fit(self, ctx: FitContext) -> Tensor:
+        log_w = self.mix(self.inner.fit(ctx), self.share)
+        self.diagnostics = {**self.inner.diagnostics, "disc/defensive_share": self.share}
+        self._fits += 1
+        return log_w
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "inner": self.inner.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.inner.load_state_dict(state.get("inner", {}))

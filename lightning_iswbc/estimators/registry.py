@@ -3,7 +3,8 @@
 ``make_estimator("conditional@marginal_power=0.5@hidden_sizes=64x64")`` is sugar over the classes:
 ``ConditionalRatio(marginal_power=0.5, hidden_sizes=(64, 64))``. Names joined by ``*`` multiply
 their weights (:class:`~lightning_iswbc.estimators.ProductRatio`); ``pool_episodes=λ`` (and
-``pool_stat=``) wraps the estimator in :class:`~lightning_iswbc.estimators.EpisodePooled`.
+``pool_stat=``) wraps the estimator in :class:`~lightning_iswbc.estimators.EpisodePooled`, and
+``defensive=s`` (after any pooling) in :class:`~lightning_iswbc.estimators.DefensiveMixture`.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from lightning_iswbc.estimators.base import RatioEstimator
-from lightning_iswbc.estimators.compose import EpisodePooled, ProductRatio
+from lightning_iswbc.estimators.compose import DefensiveMixture, EpisodePooled, ProductRatio
 from lightning_iswbc.estimators.crossfit import ConditionalRatio, CrossFitDiscriminator
 from lightning_iswbc.estimators.factorised import FactorisedClassifierRatio
 from lightning_iswbc.estimators.mixture import MixtureActionRatio
@@ -80,11 +81,15 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     cls = REGISTRY[base]
     own: dict[str, Any] = {}
     pool: dict[str, Any] = {}
+    defensive: float | None = None
     for o in opts:
         key, eq, value = o.partition("=")
         if not eq or not key:
             raise ValueError(f"estimator options are written key=value, got {o!r} in {name!r}")
         v = _option(value)
+        if key == "defensive":
+            defensive = v
+            continue
         if key in _POOL_OPTIONS:
             pool[_POOL_OPTIONS[key]] = v if v in EpisodePooled.RULES or key == "pool_stat" else float(v)
             continue
@@ -98,9 +103,10 @@ def make_estimator(name: str, **kwargs: Any) -> RatioEstimator:
     unknown = sorted(set(own) - set(valid))
     if unknown:
         raise ValueError(f"{cls.__name__} ({base!r}) has no option {', '.join(map(repr, unknown))}; its options are "
-                         f"{', '.join(valid) or '(none)'}" + (", and pool_episodes=, pool_stat= (episode pooling)"
-                                                             if base != "auto" else ""))  # fmt: skip
+                         f"{', '.join(valid) or '(none)'}" + (", and pool_episodes=, pool_stat= (episode pooling), "
+                                                             "defensive= (NBCU mixed in)" if base != "auto" else ""))  # fmt: skip
     if "statistic" in pool and "strength" not in pool:
         raise ValueError(f"pool_stat is an option of the episode pooling: add pool_episodes=λ to {name!r}")
     est = cls(**own)
-    return EpisodePooled(est, **pool) if pool else est
+    est = EpisodePooled(est, **pool) if pool else est
+    return est if defensive is None else DefensiveMixture(est, defensive)

@@ -10,14 +10,19 @@ from torch import Tensor, nn
 
 from lightning_iswbc.data import UnionDataset
 from lightning_iswbc.estimators.base import FitContext, RatioEstimator, _Subset, encoded_batch, trusted_folds
+from lightning_iswbc.estimators.compose import DefensiveMixture
 from lightning_iswbc.estimators.ensemble import EnsembleMLP, FoldSplit, check_common
 from lightning_iswbc.estimators.registry import make_estimator
 
-__all__ = ["BASELINES", "CRITERIA", "REFIT_SUPPLEMENTARY", "HeldOutSelection"]
+__all__ = ["BASELINES", "CANDIDATES", "CRITERIA", "REFIT_SUPPLEMENTARY", "HeldOutSelection"]
 
 #: Candidates that are not estimators: BC (weight 1 on the trusted samples, 0 elsewhere) and NBCU
 #: (weight 1 everywhere).
 BASELINES = ("bc", "nbcu")
+#: The default candidates: the label ratio, the label ratio mixed half-and-half with NBCU's weights
+#: (:class:`~lightning_iswbc.estimators.DefensiveMixture`, for trusted sets too small for the ratio
+#: alone), BC and NBCU.
+CANDIDATES = ("labels", "labels@defensive=0.5", "bc", "nbcu")
 #: Held-out scores a selection can rank by (lower is better): log-loss, Brier score, error rate.
 CRITERIA = ("logloss", "brier", "error")
 #: At most this many supplementary samples in each per-fold refit (``refit=True``): a bound on cost.
@@ -41,6 +46,9 @@ class HeldOutSelection(RatioEstimator):
 
     ``"bc"`` and ``"nbcu"`` compete too, so the selection falls back to either where the
     estimators' weights train a worse classifier than the trusted samples alone or the whole union.
+    A candidate ``"X@defensive=s"`` whose ``X`` is a candidate too is ``X``'s weights mixed with
+    NBCU's (:class:`~lightning_iswbc.estimators.DefensiveMixture`), made from ``X``'s fits: it costs
+    no fit of its own.
 
     By default (``refit=True``) every estimator candidate is fitted once per fold, without that
     fold's trusted samples, so nothing it is scored on has been seen; only the kept candidate is then
@@ -60,7 +68,8 @@ class HeldOutSelection(RatioEstimator):
     (``docs/decisions.md``).
 
     Args:
-        candidates: cross-fitted estimator names with options (``make_estimator``), ``"bc"``, ``"nbcu"``.
+        candidates: cross-fitted estimator names with options (``make_estimator``), ``"bc"``, ``"nbcu"``
+            (default :data:`CANDIDATES`).
         criterion: what ranks them (:data:`CRITERIA`); all three are logged.
         folds: folds of the trusted samples.
         steps, batch_size, hidden_sizes, lr: the criterion's classifiers (Adam).
@@ -76,7 +85,7 @@ class HeldOutSelection(RatioEstimator):
 
     name = "select"
 
-    def __init__(self, candidates: Sequence[str] = ("labels", "bc", "nbcu"), criterion: str = "logloss",
+    def __init__(self, candidates: Sequence[str] = CANDIDATES, criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
                  lr: float = 1e-3, refit: bool = True,
                  refit_supplementary: int | None = REFIT_SUPPLEMENTARY) -> None:  # fmt: skip
@@ -96,6 +105,7 @@ class HeldOutSelection(RatioEstimator):
                                  "samples it would be scored on, so the selection would favour it; use a "
                                  "cross-fitted estimator ('crossfit', 'factorised', 'labels') or 'bc'/'nbcu'")  # fmt: skip
         self.candidates, self.criterion, self.folds = candidates, criterion, folds
+        self._mixes = {c: m for c in candidates if (m := _mixed(c, candidates)) is not None}
         self.steps, self.batch_size, self.hidden_sizes, self.lr = steps, batch_size, tuple(hidden_sizes), lr
         if refit_supplementary is not None and refit_supplementary < 1:
             raise ValueError(f"`refit_supplementary` should be a positive count or None (all), got {refit_supplementary}")
@@ -113,7 +123,7 @@ class HeldOutSelection(RatioEstimator):
                              "it needs discrete targets (target_embedding='onehot'); for continuous targets pick an "
                              "estimator (README, 'Which estimator')")  # fmt: skip
         fold, k = self._folds(ctx)
-        fitted: list[str] = []  # the estimator candidates fitted on everything in this call
+        fitted: dict[str, Tensor] = {}  # the estimator candidates fitted on everything in this call
         if self.refit:  # scored by the per-fold fits; only the kept candidate is fitted on everything
             per_fold = self._refitted(ctx, fold, k)
             self.scores_ = self._scores(ctx, [per_fold.get(c) or [ctx.postprocess(self._fit_one(ctx, c, fitted))] * k
@@ -126,8 +136,9 @@ class HeldOutSelection(RatioEstimator):
             best = self._best()
             log_w = logs[best]
         self.selected_ = self.candidates[best]
-        inner = self._inner.get(self.selected_)
-        others = {f"disc/{c}/{k.removeprefix('disc/')}": v for c in fitted if c != self.selected_
+        source = self._mixes.get(self.selected_, (self.selected_,))[0]
+        inner = self._inner.get(source)
+        others = {f"disc/{c}/{k.removeprefix('disc/')}": v for c in fitted if c != source
                   for k, v in self._inner[c].diagnostics.items()}  # fmt: skip
         self.diagnostics = {**(inner.diagnostics if inner is not None else {}), **others,
                             **{f"disc/select/{c}/{k}": v for c, s in self.scores_.items() for k, v in s.items()},
@@ -135,18 +146,22 @@ class HeldOutSelection(RatioEstimator):
         self._fits += 1
         return log_w.to(ctx.device)
 
-    def _fit_one(self, ctx: FitContext, c: str, fitted: list[str]) -> Tensor:
-        """Candidate ``c``'s log-ratio on the whole union, fitted on all of it (an estimator's name
-        is added to ``fitted``)."""
+    def _fit_one(self, ctx: FitContext, c: str, fitted: dict[str, Tensor]) -> Tensor:
+        """Candidate ``c``'s log-ratio on the whole union, fitted on all of it, once per call: an
+        estimator's is kept in ``fitted``, a mixture's made from its source's."""
         is_e = ctx.union.is_expert
         if c == "bc":
             return torch.where(is_e, 0.0, _NONE)
         if c == "nbcu":
             return torch.zeros(len(is_e))
-        est = self._inner.get(c) or make_estimator(c)
-        self._inner[c] = est
-        fitted.append(c)
-        return est.fit(ctx).detach().float().cpu()
+        if c in self._mixes:
+            source, share = self._mixes[c]
+            return DefensiveMixture.mix(self._fit_one(ctx, source, fitted), share)
+        if c not in fitted:
+            est = self._inner.get(c) or make_estimator(c)
+            self._inner[c] = est
+            fitted[c] = est.fit(ctx).detach().float().cpu()
+        return fitted[c]
 
     def _best(self) -> int:
         """The candidate with the lowest score by the criterion; ties go to the earlier one."""
@@ -166,27 +181,35 @@ class HeldOutSelection(RatioEstimator):
     def _refitted(self, ctx: FitContext, fold: Tensor, k: int) -> dict[str, list[Tensor]]:
         """Per estimator candidate, per fold: its post-processed weights on the whole union, fitted
         without the fold's trusted samples (which get weight 0, as do the supplementary samples
-        beyond ``refit_supplementary``)."""
-        out: dict[str, list[Tensor]] = {}
+        beyond ``refit_supplementary``); a mixture's are made from its source's fits."""
         supp = torch.nonzero(fold == k).reshape(-1)
         cap = self.refit_supplementary
         if cap is not None and len(supp) > cap:
             g = torch.Generator().manual_seed(ctx.seed + 7919 * (self._fits + 53))
             supp = supp[torch.randperm(len(supp), generator=g)[:cap]].sort().values
+        keeps = [torch.nonzero((fold != f) & (fold != k)).reshape(-1) for f in range(k)]
+        raw: dict[str, list[Tensor]] = {}  # per estimator candidate, per fold: the log-ratios on rows[f]
         for c in self.candidates:
-            if c in BASELINES:
+            if c in BASELINES or c in self._mixes:
                 continue
-            out[c] = []
+            raw[c] = []
             for f in range(k):
-                keep = torch.nonzero((fold != f) & (fold != k)).reshape(-1)
-                sub = UnionDataset(_Rows(ctx.union, keep), _Rows(ctx.union, supp))
+                sub = UnionDataset(_Rows(ctx.union, keeps[f]), _Rows(ctx.union, supp))
                 sub_ctx = FitContext(sub, input_key=ctx.input_key, target_key=ctx.target_key,
                                      target_embedding=ctx.target_embedding, encode=ctx.encode, device=ctx.device,
                                      seed=ctx.seed + 613 * (f + 1), draw_seed=ctx.draw_seed + 613 * (f + 1),
                                      rank=ctx.rank, world_size=ctx.world_size,
                                      inference_batch_size=ctx.inference_batch_size, table_limit=ctx.table_limit)  # fmt: skip
+                raw[c].append(make_estimator(c).fit(sub_ctx).detach().float().cpu())
+        out: dict[str, list[Tensor]] = {}
+        for c in self.candidates:
+            if c in BASELINES:
+                continue
+            source, share = self._mixes.get(c, (c, None))
+            out[c] = []
+            for f, log_w in enumerate(raw[source]):
                 w = torch.zeros(len(fold))
-                w[torch.cat([keep, supp])] = ctx.postprocess(make_estimator(c).fit(sub_ctx).detach().float().cpu())
+                w[torch.cat([keeps[f], supp])] = ctx.postprocess(log_w if share is None else DefensiveMixture.mix(log_w, share))
                 out[c].append(w)
         return out
 
@@ -253,6 +276,16 @@ class HeldOutSelection(RatioEstimator):
         for c, inner in state.get("inner", {}).items():
             self._inner[c] = make_estimator(c)
             self._inner[c].load_state_dict(inner)
+
+
+def _mixed(c: str, candidates: Sequence[str]) -> tuple[str, float] | None:
+    """``("X", s)`` for a candidate ``"X@defensive=s"`` whose ``X`` is among ``candidates``, else None."""
+    base, *opts = c.split("@")
+    share = [o.partition("=")[2] for o in opts if o.startswith("defensive=")]
+    source = "@".join([base, *(o for o in opts if not o.startswith("defensive="))])
+    if len(share) != 1 or source not in candidates:
+        return None
+    return source, float(share[0])
 
 
 class _Rows(_Subset):

@@ -163,7 +163,7 @@ def paired_table(pairs: Sequence[dict[str, Any]]) -> tuple[str, list[str]]:
 
 
 #: The selection's candidates and the suite methods whose runs give each one's true score.
-CANDIDATE_METHODS = {"labels": "iswbc_labels", "bc": "bc", "nbcu": "nbcu"}
+CANDIDATE_METHODS = {"labels": "iswbc_labels", "labels@defensive=0.5": "iswbc_defensive", "bc": "bc", "nbcu": "nbcu"}
 
 
 def selection_table(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> tuple[str, list[str]]:

@@ -8,9 +8,11 @@ Two kinds of cells:
   MLP 64-256-256-10, Adam 1e-3, batch 64) on six data selections: ``bc`` (trusted only), ``nbcu``
   (the union, weight 1), ``iswbc`` (the union weighted by ``DiscriminatorCallback`` with the
   library's default estimator, ``estimator="auto"``: on labels the held-out selection among the
-  label ratio, BC and NBCU), ``iswbc_labels`` (the same with the label ratio, ``"labels"``, so each
-  pick can be scored against the candidates' own runs), ``iswbc_paper`` (the same with the paper's
-  in-sample discriminator on [pixels, one-hot label], fitted before training) and ``oracle``
+  label ratio, the label ratio mixed half-and-half with NBCU, BC and NBCU), ``iswbc_labels`` and
+  ``iswbc_defensive`` (the same with the label ratio, ``"labels"``, and with its mixture,
+  ``"labels@defensive=0.5"``, so each pick can be scored against the candidates' own runs),
+  ``iswbc_paper`` (the same with the paper's in-sample discriminator on [pixels, one-hot label],
+  fitted before training) and ``oracle``
   (trusted + the clean supplementary rows; it alone reads the corruption flags), and the baselines
   ``demodice`` (every row a one-step episode, ``γ = 0``, the union's inputs its initial states) and
   ``dwbc`` (the classifier's own log-likelihood in its discriminator), both as published otherwise.
@@ -60,7 +62,9 @@ from recipes.digits.run import Classifier
 from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
-METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_paper", "oracle", "demodice", "dwbc")
+METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_defensive", "iswbc_paper", "oracle", "demodice", "dwbc")
+#: The methods that fit one of the default's candidates by name, and its estimator.
+CANDIDATE_ESTIMATORS = {"iswbc_labels": "labels", "iswbc_defensive": "labels@defensive=0.5"}
 #: Learners of the trained control cells: every method of the recipes' one factory.
 CONTROL_METHODS = ALL_METHODS
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
@@ -75,8 +79,9 @@ class Config:
 
     Attributes:
         cells: trained digits cells, ``kind[:rate][@n_trusted]`` (``recipes/robustness/corruptions.py``).
-        methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_labels (the
-            estimator ``"labels"``, one of the default's candidates on labels), iswbc_paper, oracle,
+        methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_labels and
+            iswbc_defensive (the estimators ``"labels"`` and ``"labels@defensive=0.5"``, two of the
+            default's candidates on labels), iswbc_paper, oracle,
             demodice (each row a one-step episode: ``done = 1``, ``γ = 0``, the union's inputs its
             initial states, so ``ν(x)`` divides the input ratio out of the cost network's), dwbc.
         seeds: seeds of the trained cells (the split, the corruption, the networks, the batches).
@@ -153,8 +158,8 @@ def _callback(trusted: dict, union: Any, method: str, cfg: Config, seed: int) ->
     """The training-time weighting: ``DiscriminatorCallback`` with the default estimator fitted before
     training, or the paper's (on the classifier's features, refitted every 10 epochs, or on pixels, once)."""
     post = WeightPostprocess(clip_max=cfg.clip_max, delta=cfg.delta)
-    if method in ("iswbc", "iswbc_labels"):
-        est = cfg.default if method == "iswbc" else "labels"
+    if method == "iswbc" or method in CANDIDATE_ESTIMATORS:
+        est = cfg.default if method == "iswbc" else CANDIDATE_ESTIMATORS[method]
         return DiscriminatorCallback(trusted, union, est, target_embedding="onehot", postprocess=post, seed=seed)
     features = cfg.paper_input == "classifier"
     est = make_estimator(cfg.paper, optimizer_kwargs={"lr": 1e-3, "weight_decay": 1e-4}) if features else cfg.paper
@@ -282,7 +287,7 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
     for c in cfg.cells:
         for seed in cfg.seeds:
             for m in cfg.methods:
-                est = {"iswbc": {"estimator": cfg.default}, "iswbc_labels": {"estimator": "labels"},
+                est = {"iswbc": {"estimator": cfg.default}, **{k: {"estimator": v} for k, v in CANDIDATE_ESTIMATORS.items()},
                        "iswbc_paper": {"estimator": cfg.paper, "paper_input": cfg.paper_input}}.get(m, {})  # fmt: skip
                 post = {"clip_max": cfg.clip_max, "delta": cfg.delta} if est else {}
                 cells.append(Cell(f"{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("trained", c, m, seed, cfg),
