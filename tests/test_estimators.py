@@ -916,6 +916,59 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
         HeldOutSelection(("counting", "bc"), refit=False, refit_supplementary=25)
 
 
+def test_defensive_mixture_is_the_ratio_towards_a_trusted_union_mixture() -> None:
+    """``defensive=s``: ``w = (1 − s) w_inner + s``, never below ``s``; bad shares are refused."""
+    from lightning_iswbc.estimators import DefensiveMixture, RatioEstimator
+
+    class Fixed(RatioEstimator):
+        name = "fixed"
+
+        def fit(self, ctx: FitContext) -> torch.Tensor:
+            return torch.where(ctx.union.is_expert, 1.0, -30.0)
+
+    expert, supp = label_problem(n_e=6, n_s=20)
+    ctx = FitContext(make_union(expert, supp), target_embedding="onehot")
+    est = DefensiveMixture(Fixed(), share=0.25)
+    w = est.fit(ctx).exp()
+    assert torch.allclose(w[:6], torch.full((6,), 0.75 * math.e + 0.25)) and torch.allclose(w[6:], torch.full((20,), 0.25))
+    assert est.name == "fixed+nbcu" and est.diagnostics["disc/defensive_share"] == 0.25
+    assert make_estimator("factorised@steps=5@defensive=0.5").inner.steps == 5
+    for bad in (0.0, 1.0, True):
+        with pytest.raises(ValueError, match=r"NBCU's share of the mixture, in \(0, 1\)"):
+            DefensiveMixture(Fixed(), bad)
+
+
+def test_selection_mixture_candidate_is_made_from_its_sources_fits(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A candidate ``X@defensive=s`` beside ``X`` fits nothing of its own: the per-fold fits and the
+    final one are ``X``'s, mixed; kept, it returns ``X``'s weights mixed with NBCU's."""
+    from lightning_iswbc.estimators import REGISTRY, DefensiveMixture, RatioEstimator
+
+    seen: list[int] = []
+
+    class Counting(RatioEstimator):
+        name = "counting"
+
+        def fit(self, ctx: FitContext) -> torch.Tensor:
+            seen.append(len(ctx.union))
+            return torch.where(ctx.union.is_expert, 0.0, -30.0)
+
+    monkeypatch.setitem(REGISTRY, "counting", Counting)
+    expert, supp = label_problem(n_e=6, n_s=400)  # clean labels, few trusted: the mixture keeps the union
+    union = make_union(expert, supp)
+    for refit, fits in ((True, [404] * 3 + [406]), (False, [406])):
+        seen.clear()
+        est = HeldOutSelection(("counting@defensive=0.5", "counting", "bc"), steps=300, hidden_sizes=(16,), folds=3,
+                               refit=refit)  # fmt: skip
+        w = est.fit(FitContext(union, target_embedding="onehot"))
+        assert est.selected_ == "counting@defensive=0.5" and seen == fits
+        assert torch.allclose(w, DefensiveMixture.mix(torch.where(union.is_expert, 0.0, -30.0), 0.5))
+        assert set(est.scores_) == {"counting@defensive=0.5", "counting", "bc"}
+    seen.clear()  # alone, without its source among the candidates, it is an estimator like any other
+    HeldOutSelection(("counting@defensive=0.5", "bc"), steps=10, hidden_sizes=(8,), folds=3).fit(
+        FitContext(union, target_embedding="onehot"))  # fmt: skip
+    assert seen[:3] == [404] * 3
+
+
 def test_crossfit_early_stopping_with_folds_that_hold_no_trusted_sample() -> None:
     """Three trusted samples over five folds: the folds without one borrow another's for early
     stopping instead of failing (the input-shift test meets this on a handful of trusted samples)."""
