@@ -15,6 +15,15 @@
   sequence seeded by the cell's seed) whose return over two probe episodes lies 25-60% of the way
   from the random policy's to the expert's: a medium policy, neither the expert nor one that falls
   at once (single draws at σ = 0.6 on Hopper scored from 4 to 2900 against the expert's 2150).
+- ``other_agent``: 10 clean expert trajectories plus ``n_worse`` trajectories of **another agent**
+  (the corrupted part): a SAC actor (SB3, an MLP) where the committed expert is ARS's linear policy
+  or another SAC run, trained by ``python -m recipes.mujoco.experts --algo sac --out AGENT_DIR
+  --work AGENT_DIR`` (:data:`AGENT_DIR`), acting deterministically: a competent policy whose actions
+  differ from the trusted expert's;
+- ``replay``: 10 clean expert trajectories plus the **replay of that agent's training** (the
+  corrupted part): every transition it collected while learning, in order, from its random warm-up
+  to its last policy, as D4RL's replay sets (``AGENT_DIR/<env>_replay.hdf5``, written by the same
+  command).
 
 The trusted data are the first expert trajectory, every ``SUBSAMPLE``-th step (20 unless given: 50
 transitions; 1 is the paper's protocol), as in the MuJoCo recipe.
@@ -32,7 +41,10 @@ from torch import Tensor
 if TYPE_CHECKING:  # the MuJoCo recipe needs gymnasium: imported where a cell is loaded
     from recipes.mujoco.data import OfflineData
 
-SETTINGS = ("noisy_expert", "expert_random", "gaussian", "worse")
+SETTINGS = ("noisy_expert", "expert_random", "gaussian", "worse", "other_agent", "replay")
+#: Where ``other_agent`` and ``replay`` read the second agent (``<env>.npz``) and its training's
+#: replay (``<env>_replay.hdf5``).
+AGENT_DIR = "runs/robustness_agent"
 #: ``gaussian``: the noise's standard deviation, in half-widths of the action box.
 GAUSSIAN_SIGMA = 0.5
 #: The perturbation sizes :func:`medium` tries, largest first (the MLP experts need smaller ones).
@@ -48,8 +60,8 @@ class ControlData:
             :attr:`trusted`, :attr:`supplementary` and :attr:`is_corrupted` are its ``expert``,
             ``supplementary`` (``obs``, ``action`` float32 in [-1, 1], ``is_init`` and the rest of the
             recipe's keys) and ``is_corrupted`` (bool per supplementary transition).
-        worse_return: ``worse``, ``gaussian``: the corrupted policy's mean return over its recorded
-            episodes (NaN otherwise).
+        worse_return: ``worse``, ``gaussian``, ``other_agent``, ``replay``: the corrupted part's mean
+            return over its recorded episodes (NaN otherwise).
         expert_return: the committed expert's measured mean return.
         worse_sigma: ``worse``: the perturbation size of the weaker policy; ``gaussian``: the action
             noise's σ (NaN otherwise).
@@ -132,13 +144,18 @@ def gaussian_policy(act: Any, low: np.ndarray, high: np.ndarray, sigma: float, s
     return noisy
 
 
-def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
-    """The data of a control cell (see the module docstring), deterministic in ``(spec, seed)``."""
+def load(spec: str, seed: int, *, n_worse: int = 15, agent_dir: str = AGENT_DIR) -> ControlData:
+    """The data of a control cell (see the module docstring), deterministic in ``(spec, seed)``.
+
+    Raises:
+        FileNotFoundError: ``other_agent`` or ``replay`` without the second agent's files in
+            ``agent_dir`` (the message has the command that makes them).
+    """
     from recipes.mujoco.experts import ensure_minari, load_expert
 
     env, setting, every = parse(spec)
     expert = load_expert(env)
-    if setting not in ("gaussian", "worse"):
+    if setting not in ("gaussian", "worse", "other_agent", "replay"):
         from recipes.mujoco.train import Config, load_data
 
         d = load_data(Config(env=env, setting=setting, seed=seed, subsample=every))
@@ -153,9 +170,11 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
         space = gym.make(env).action_space
         act = gaussian_policy(expert.act, space.low, space.high, GAUSSIAN_SIGMA, seed)
         weak, sigma = collect(env, act, n_worse, seed=50_000 + 100 * seed), GAUSSIAN_SIGMA
-    else:
+    elif setting == "worse":
         policy, sigma = medium(env, expert, seed)
         weak = collect(env, policy.act, n_worse, seed=20_000 + 100 * seed)
+    else:
+        weak, sigma = _other_agent(env, setting, seed, n_worse, agent_dir), float("nan")
     supp, row = [], 0
     for t in [*source[1:11], *weak]:
         supp.append({**t, "row": np.arange(row, row + len(t["reward"]))})
@@ -163,3 +182,20 @@ def load(spec: str, seed: int, *, n_worse: int = 15) -> ControlData:
     corrupted = np.concatenate([np.full(len(t["reward"]), i >= 10) for i, t in enumerate(supp)])
     d = make_own(source[:1], supp, corrupted, subsample=every)
     return ControlData(d, float(returns(weak).mean()), expert.mean_return, sigma)
+
+
+def _other_agent(env: str, setting: str, seed: int, n_worse: int, agent_dir: str) -> list[dict[str, np.ndarray]]:
+    """``other_agent``: ``n_worse`` trajectories of the second agent; ``replay``: its training's replay."""
+    from pathlib import Path
+
+    from recipes.mujoco.data import collect, load_hdf5
+    from recipes.mujoco.experts import load_expert
+
+    path = Path(agent_dir) / (f"{env}.npz" if setting == "other_agent" else f"{env}_replay.hdf5")
+    if not path.is_file():
+        raise FileNotFoundError(f"the {setting} cell reads a second agent's files, and {path} is missing; make them "
+                                f"with `python -m recipes.mujoco.experts --env {env} --algo sac --steps 100000 "
+                                f"--chunk 20000 --work {agent_dir} --out {agent_dir}` (about 25 minutes of a core)")  # fmt: skip
+    if setting == "replay":
+        return load_hdf5(path)
+    return collect(env, load_expert(env, agent_dir).act, n_worse, seed=60_000 + 100 * seed)

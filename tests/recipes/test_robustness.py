@@ -223,6 +223,41 @@ def test_control_cells_parse_and_the_weaker_policy_is_a_fixed_perturbation_of_th
     assert np.abs(delta).mean() == pytest.approx(0.3 * np.abs(expert.weight).mean() * np.sqrt(2 / np.pi), rel=0.3)
 
 
+def test_other_agent_and_replay_cells_add_a_second_agents_data_flagged_as_corrupted(monkeypatch, tmp_path) -> None:  # noqa: ANN001
+    """``other_agent``: 10 clean expert trajectories and the second agent's own; ``replay``: the same
+    10 and every transition of its training's replay; both flag exactly the second agent's part, and
+    without its files the cell says which command makes them."""
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("mujoco")
+    pytest.importorskip("h5py")
+    from recipes.mujoco import data as mujoco_data
+    from recipes.mujoco import experts
+    from recipes.mujoco.data import collect, to_hdf5
+    from recipes.robustness import control
+
+    rng = np.random.default_rng(0)
+    source = collect("Hopper-v5", lambda obs: rng.uniform(-1, 1, 3).astype(np.float32), 11, seed=0, max_steps=30)
+    monkeypatch.setattr(experts, "ensure_minari", lambda env: ("iswbc/hopper/expert-v0", None))
+    monkeypatch.setattr(mujoco_data, "load_minari", lambda eid: source)
+    with pytest.raises(FileNotFoundError, match="--algo sac"):
+        control.load("Hopper-v5:other_agent", 0, agent_dir=str(tmp_path))
+    g = np.random.default_rng(1)
+    agent = experts.MLPExpert([g.normal(size=(8, 11)), g.normal(size=(3, 8))], [np.zeros(8), np.zeros(3)], 1.0, 0.0, 0.0)
+    agent.save(tmp_path / "Hopper-v5.npz")
+    replay = collect("Hopper-v5", lambda obs: rng.uniform(-1, 1, 3).astype(np.float32), 4, seed=5, max_steps=25)
+    to_hdf5(tmp_path / "Hopper-v5_replay.hdf5", replay)
+    clean = sum(len(t["reward"]) for t in source[1:11])
+    for setting, n_worse in (("other_agent", 3), ("replay", 3)):
+        d = control.load(f"Hopper-v5:{setting}", 0, n_worse=n_worse, agent_dir=str(tmp_path))
+        flags = d.is_corrupted
+        assert not flags[:clean].any() and flags[clean:].all()
+        if setting == "replay":
+            assert len(flags) - clean == sum(len(t["reward"]) for t in replay)
+            assert np.isnan(d.worse_sigma)
+    with pytest.raises(ValueError, match="SETTING one of"):
+        control.parse("Hopper-v5:replays")
+
+
 def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_data(monkeypatch, tmp_path, capsys) -> None:  # noqa: ANN001
     pytest.importorskip("gymnasium")
     pytest.importorskip("mujoco")
