@@ -70,7 +70,8 @@ CONTROL_METHODS = ALL_METHODS
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
               "covariate@100", "symmetric:0.4@10", "symmetric:0.4@1000", "instance@10", "instance@1000")  # fmt: skip
 FULL_CONTROL = tuple(f"{env}:{s}" for env in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5")
-                     for s in ("noisy_expert", "expert_random", "gaussian", "worse")) + ("Hopper-v5:worse:1",)  # fmt: skip
+                     for s in ("noisy_expert", "expert_random", "gaussian", "worse")) + (
+    "Hopper-v5:worse:1", "Hopper-v5:other_agent", "Hopper-v5:replay")  # fmt: skip
 
 
 @dataclass
