@@ -19,10 +19,10 @@ __all__ = ["BASELINES", "CANDIDATES", "CRITERIA", "REFIT_SUPPLEMENTARY", "HeldOu
 #: Candidates that are not estimators: BC (weight 1 on the trusted samples, 0 elsewhere) and NBCU
 #: (weight 1 everywhere).
 BASELINES = ("bc", "nbcu")
-#: The default candidates: the label ratio, the label ratio mixed half-and-half with NBCU's weights
-#: (:class:`~lightning_iswbc.estimators.DefensiveMixture`, for trusted sets too small for the ratio
-#: alone), BC and NBCU.
-CANDIDATES = ("labels", "labels@defensive=0.5", "bc", "nbcu")
+#: The default candidates: the label ratio, BC and NBCU. ``"labels@defensive=0.5"`` (the label
+#: ratio mixed half-and-half with NBCU's weights) may be added for trusted sets of a few dozen
+#: samples; as a default it cost the held-out choice on inputs the union shares (``docs/decisions.md``).
+CANDIDATES = ("labels", "bc", "nbcu")
 #: Held-out scores a selection can rank by (lower is better): log-loss, Brier score, error rate.
 CRITERIA = ("logloss", "brier", "error")
 #: At most this many supplementary samples in each per-fold refit (``refit=True``): a bound on cost.

@@ -8,9 +8,9 @@ Two kinds of cells:
   MLP 64-256-256-10, Adam 1e-3, batch 64) on six data selections: ``bc`` (trusted only), ``nbcu``
   (the union, weight 1), ``iswbc`` (the union weighted by ``DiscriminatorCallback`` with the
   library's default estimator, ``estimator="auto"``: on labels the held-out selection among the
-  label ratio, the label ratio mixed half-and-half with NBCU, BC and NBCU), ``iswbc_labels`` and
-  ``iswbc_defensive`` (the same with the label ratio, ``"labels"``, and with its mixture,
-  ``"labels@defensive=0.5"``, so each pick can be scored against the candidates' own runs),
+  label ratio, BC and NBCU), ``iswbc_labels`` (the same with the label ratio, ``"labels"``, so each
+  pick can be scored against the candidates' own runs), ``iswbc_defensive`` (the label ratio mixed
+  half-and-half with NBCU, ``"labels@defensive=0.5"``, a candidate one may add),
   ``iswbc_paper`` (the same with the paper's in-sample discriminator on [pixels, one-hot label],
   fitted before training) and ``oracle``
   (trusted + the clean supplementary rows; it alone reads the corruption flags), and the baselines
@@ -81,8 +81,8 @@ class Config:
     Attributes:
         cells: trained digits cells, ``kind[:rate][@n_trusted]`` (``recipes/robustness/corruptions.py``).
         methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_labels and
-            iswbc_defensive (the estimators ``"labels"`` and ``"labels@defensive=0.5"``, two of the
-            default's candidates on labels), iswbc_paper, oracle,
+            iswbc_defensive (the estimators ``"labels"``, one of the default's candidates on labels,
+            and ``"labels@defensive=0.5"``, one a selection may add), iswbc_paper, oracle,
             demodice (each row a one-step episode: ``done = 1``, ``γ = 0``, the union's inputs its
             initial states, so ``ν(x)`` divides the input ratio out of the cost network's), dwbc.
         seeds: seeds of the trained cells (the split, the corruption, the networks, the batches).
