@@ -188,7 +188,7 @@ class HeldOutSelection(RatioEstimator):
             g = torch.Generator().manual_seed(ctx.seed + 7919 * (self._fits + 53))
             supp = supp[torch.randperm(len(supp), generator=g)[:cap]].sort().values
         keeps = [torch.nonzero((fold != f) & (fold != k)).reshape(-1) for f in range(k)]
-        raw: dict[str, list[Tensor]] = {}  # per estimator candidate, per fold: the log-ratios on rows[f]
+        raw: dict[str, list[Tensor]] = {}  # per estimator candidate, per fold: log-ratios on keeps[f], then supp
         for c in self.candidates:
             if c in BASELINES or c in self._mixes:
                 continue
