@@ -18,8 +18,8 @@
 - ``other_agent``: 10 clean expert trajectories plus ``n_worse`` trajectories of **another agent**
   (the corrupted part): a SAC actor (SB3, an MLP) where the committed expert is ARS's linear policy
   or another SAC run, trained by ``python -m recipes.mujoco.experts --algo sac --out AGENT_DIR
-  --work AGENT_DIR`` (:data:`AGENT_DIR`), acting deterministically: a competent policy whose actions
-  differ from the trusted expert's;
+  --work AGENT_DIR`` (:data:`AGENT_DIR`), acting deterministically: a policy of its own whose actions
+  differ from the trusted expert's (how well it does depends on its training steps);
 - ``replay``: 10 clean expert trajectories plus the **replay of that agent's training** (the
   corrupted part): every transition it collected while learning, in order, from its random warm-up
   to its last policy, as D4RL's replay sets (``AGENT_DIR/<env>_replay.hdf5``, written by the same
@@ -194,8 +194,8 @@ def _other_agent(env: str, setting: str, seed: int, n_worse: int, agent_dir: str
     path = Path(agent_dir) / (f"{env}.npz" if setting == "other_agent" else f"{env}_replay.hdf5")
     if not path.is_file():
         raise FileNotFoundError(f"the {setting} cell reads a second agent's files, and {path} is missing; make them "
-                                f"with `python -m recipes.mujoco.experts --env {env} --algo sac --steps 100000 "
-                                f"--chunk 20000 --work {agent_dir} --out {agent_dir}` (about 25 minutes of a core)")  # fmt: skip
+                                f"with `python -m recipes.mujoco.experts --env {env} --algo sac --steps 40000 "
+                                f"--chunk 20000 --work {agent_dir} --out {agent_dir}` (the suite's agent)")  # fmt: skip
     if setting == "replay":
         return load_hdf5(path)
     return collect(env, load_expert(env, agent_dir).act, n_worse, seed=60_000 + 100 * seed)

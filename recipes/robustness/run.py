@@ -63,8 +63,9 @@ from recipes.robustness import control as control_data
 from recipes.robustness import corruptions, report
 
 METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_defensive", "iswbc_paper", "oracle", "demodice", "dwbc")
-#: The methods that fit one of the default's candidates by name, and its estimator.
-CANDIDATE_ESTIMATORS = {"iswbc_labels": "labels", "iswbc_defensive": "labels@defensive=0.5"}
+#: The methods that fit a selection candidate by name, and its estimator (the report's
+#: ``CANDIDATE_METHODS`` read the other way; BC and NBCU are methods of their own).
+CANDIDATE_ESTIMATORS = {m: c for c, m in report.CANDIDATE_METHODS.items() if c not in ("bc", "nbcu")}
 #: Learners of the trained control cells: every method of the recipes' one factory.
 CONTROL_METHODS = ALL_METHODS
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
