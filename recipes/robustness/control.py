@@ -150,10 +150,13 @@ def load(spec: str, seed: int, *, n_worse: int = 15, agent_dir: str = AGENT_DIR)
     Raises:
         FileNotFoundError: ``other_agent`` or ``replay`` without the second agent's files in
             ``agent_dir`` (the message has the command that makes them).
+        ValueError: ``agent_dir`` given for another setting, which would not read it.
     """
     from recipes.mujoco.experts import ensure_minari, load_expert
 
     env, setting, every = parse(spec)
+    if agent_dir != AGENT_DIR and setting not in ("other_agent", "replay"):
+        raise ValueError(f"`agent_dir` is read by the other_agent and replay cells only, not by {spec!r}: drop it")
     expert = load_expert(env)
     if setting not in ("gaussian", "worse", "other_agent", "replay"):
         from recipes.mujoco.train import Config, load_data

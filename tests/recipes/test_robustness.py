@@ -256,6 +256,8 @@ def test_other_agent_and_replay_cells_add_a_second_agents_data_flagged_as_corrup
             assert np.isnan(d.worse_sigma)
     with pytest.raises(ValueError, match="SETTING one of"):
         control.parse("Hopper-v5:replays")
+    with pytest.raises(ValueError, match="read by the other_agent and replay cells only"):
+        control.load("Hopper-v5:worse", 0, agent_dir=str(tmp_path))
 
 
 def test_a_trained_control_cell_trains_the_mujoco_recipes_policy_on_the_cells_data(monkeypatch, tmp_path, capsys) -> None:  # noqa: ANN001
