@@ -327,7 +327,7 @@ def test_estimator_options_are_checked() -> None:
     # What "auto" picks, by the data's kind.
     ctx = FitContext(union, target_embedding="onehot")
     assert AutoEstimator().choose(ctx) == "select"
-    assert make_estimator("select").candidates == ("labels", "bc", "nbcu")
+    assert make_estimator("select").candidates == ("labels", "bc", "labels@defensive=0.5")
     cont_e, cont_s, _ = action_noise_problem(n_e=8, n_s=16)
     assert AutoEstimator().choose(FitContext(make_union(cont_e, cont_s))) == "conditional"
     starts = {"is_init": torch.arange(len(cont_e["obs"])) % 4 == 0}

@@ -19,10 +19,12 @@ __all__ = ["BASELINES", "CANDIDATES", "CRITERIA", "REFIT_SUPPLEMENTARY", "HeldOu
 #: Candidates that are not estimators: BC (weight 1 on the trusted samples, 0 elsewhere) and NBCU
 #: (weight 1 everywhere).
 BASELINES = ("bc", "nbcu")
-#: The default candidates: the label ratio, BC and NBCU. ``"labels@defensive=0.5"`` (the label
-#: ratio mixed half-and-half with NBCU's weights) may be added for trusted sets of a few dozen
-#: samples; as a default it cost the held-out choice on inputs the union shares (``docs/decisions.md``).
-CANDIDATES = ("labels", "bc", "nbcu")
+#: The default candidates: the label ratio, BC, and the label ratio mixed half-and-half with NBCU's
+#: weights (``w/2 + 1/2``: every weight at least half NBCU's, so a poor ratio fitted on a few trusted
+#: samples cannot drop whole groups of clean samples). The mixture stands in for NBCU itself: beside
+#: both, the held-out choice moved between NBCU and the mixture on near-ties. Chosen on the
+#: robustness suite's digits cells (``docs/decisions.md``); add ``"nbcu"`` to a selection to offer it.
+CANDIDATES = ("labels", "bc", "labels@defensive=0.5")
 #: Held-out scores a selection can rank by (lower is better): log-loss, Brier score, error rate.
 CRITERIA = ("logloss", "brier", "error")
 #: At most this many supplementary samples in each per-fold refit (``refit=True``): a bound on cost.
@@ -44,8 +46,9 @@ class HeldOutSelection(RatioEstimator):
     ``disc/selected/<candidate>`` = 1, the kept candidate's own ``disc/...`` metrics, and the other
     candidates' as ``disc/<candidate>/...``.
 
-    ``"bc"`` and ``"nbcu"`` compete too, so the selection falls back to either where the
-    estimators' weights train a worse classifier than the trusted samples alone or the whole union.
+    ``"bc"`` and ``"nbcu"`` may compete too, so the selection falls back to either where the
+    estimators' weights train a worse classifier than the trusted samples alone or the whole union
+    (the default offers BC and, for NBCU, the defensive mixture below).
     A candidate ``"X@defensive=s"`` whose ``X`` is a candidate too is ``X``'s weights mixed with
     NBCU's (:class:`~lightning_iswbc.estimators.DefensiveMixture`), made from ``X``'s fits: it costs
     no fit of its own.
