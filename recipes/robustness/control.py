@@ -27,6 +27,14 @@
 
 The trusted data are the first expert trajectory, every ``SUBSAMPLE``-th step (20 unless given: 50
 transitions; 1 is the paper's protocol), as in the MuJoCo recipe.
+
+``MinAtar/GAME:SETTING`` cells (trained only, e.g. ``MinAtar/breakout:full_replay``) are the atari
+recipe's MinAtar settings on the replay of a DQN learning here (``recipes.atari.minatar``, one
+directory per game under :data:`MINATAR_DIR`): the trusted data are its last checkpoint (its
+ε-greedy behaviour at the end of training), the supplementary data every earlier checkpoint (the
+replay of the agent while it learned); ``noisy_expert`` also makes the actions of the checkpoint just
+before the last uniformly random (the corrupted part; ``full_replay`` has no corruption flag, so no
+oracle and no weight-mass column).
 """
 
 from __future__ import annotations
@@ -42,6 +50,12 @@ if TYPE_CHECKING:  # the MuJoCo recipe needs gymnasium: imported where a cell is
     from recipes.mujoco.data import OfflineData
 
 SETTINGS = ("noisy_expert", "expert_random", "gaussian", "worse", "other_agent", "replay")
+#: ``MinAtar/GAME:SETTING`` cells: the atari recipe's settings.
+MINATAR_SETTINGS = ("full_replay", "noisy_expert")
+#: Where ``MinAtar/GAME`` cells read the DQN's checkpoints (``<dir>/<game>``, with its ``scores.json``).
+MINATAR_DIR = "runs/robustness_minatar"
+#: The suite's MinAtar data: a DQN trained for this many frames, written as this many checkpoints.
+MINATAR_FRAMES, MINATAR_CHECKPOINTS = 200_000, 4
 #: Where ``other_agent`` and ``replay`` read the second agent (``<env>.npz``) and its training's
 #: replay (``<env>_replay.hdf5``).
 AGENT_DIR = "runs/robustness_agent"
@@ -93,12 +107,60 @@ def parse(spec: str) -> tuple[str, str, int]:
     """
     env, _, rest = spec.partition(":")
     setting, _, every = rest.partition(":")
+    if is_minatar(spec):
+        if not env.removeprefix("MinAtar/") or setting not in MINATAR_SETTINGS or every:
+            raise ValueError(f"a MinAtar cell looks like MinAtar/breakout:full_replay, SETTING one of "
+                             f"{MINATAR_SETTINGS} and no subsample; got {spec!r}")  # fmt: skip
+        return env, setting, 1
     if not env or setting not in SETTINGS:
         raise ValueError(f"a control cell looks like Hopper-v5:noisy_expert[:SUBSAMPLE], SETTING one of {SETTINGS}; "
                          f"got {spec!r}")  # fmt: skip
     if every and not (every.isdigit() and int(every) > 0):
         raise ValueError(f"a control cell's SUBSAMPLE is a positive whole number, got {every!r} in {spec!r}")
     return env, setting, int(every or 20)
+
+
+def is_minatar(spec: str) -> bool:
+    """Whether ``spec`` names a MinAtar cell (``MinAtar/GAME:SETTING``)."""
+    return spec.startswith("MinAtar/")
+
+
+def minatar_command(game: str, data_dir: str = MINATAR_DIR) -> str:
+    """The command that makes the suite's MinAtar data for ``game`` in ``data_dir``."""
+    return (f"python -m recipes.atari.minatar --game {game} --frames {MINATAR_FRAMES} "
+            f"--checkpoints {MINATAR_CHECKPOINTS} --out {data_dir}/{game}")  # fmt: skip
+
+
+def minatar_config(spec: str, method: str, seed: int, estimator: str, data_dir: str = MINATAR_DIR) -> Any:
+    """The atari recipe's ``Config`` of one MinAtar cell's run: its benchmark's MinAtar budget
+    (``recipes.atari.benchmark.MINATAR``), the last checkpoint trusted, the earlier ones
+    supplementary, the one before the last made noisy under ``noisy_expert``; ``estimator`` is
+    ``iswbc``'s.
+
+    Raises:
+        FileNotFoundError: the game's data are not in ``data_dir`` (the message has the command).
+        ValueError: ``oracle`` on ``full_replay``, which has no corruption to leave out.
+    """
+    import json
+    from pathlib import Path
+
+    from recipes.atari.benchmark import MINATAR
+    from recipes.atari.train import Config as AtariConfig
+
+    env, setting, _ = parse(spec)
+    game = env.removeprefix("MinAtar/")
+    scores = Path(data_dir) / game / "scores.json"
+    if not scores.is_file():
+        raise FileNotFoundError(f"the {spec} cell reads a DQN's replay, and {scores} is missing; make it with "
+                                f"`{minatar_command(game, data_dir)}`")  # fmt: skip
+    if method == "oracle" and setting != "noisy_expert":
+        raise ValueError(f"{spec} has no corrupted part to leave out: the oracle runs on MinAtar/GAME:noisy_expert only")
+    last = int(json.loads(scores.read_text())["meta"]["config"]["checkpoints"]) - 1
+    if last < 1:
+        raise ValueError(f"{scores.parent} holds one checkpoint: the suite needs a trusted one and earlier ones")
+    return AtariConfig(game=game, suite="minatar", data_dir=str(scores.parent), setting=setting, method=method,
+                       seed=seed, expert_ckpt=last, supplementary_ckpts=tuple(range(last)), noisy_ckpt=last - 1,
+                       estimator=estimator if method == "iswbc" else "factorised", **MINATAR)  # fmt: skip
 
 
 def weaker(expert: Any, sigma: float, seed: int, draw: int = 0) -> Any:
@@ -150,11 +212,13 @@ def load(spec: str, seed: int, *, n_worse: int = 15, agent_dir: str = AGENT_DIR)
     Raises:
         FileNotFoundError: ``other_agent`` or ``replay`` without the second agent's files in
             ``agent_dir`` (the message has the command that makes them).
-        ValueError: ``agent_dir`` given for another setting, which would not read it.
+        ValueError: ``agent_dir`` given for another setting, which would not read it; a MinAtar cell.
     """
     from recipes.mujoco.experts import ensure_minari, load_expert
 
     env, setting, every = parse(spec)
+    if is_minatar(spec):
+        raise ValueError(f"{spec} is read by the atari recipe (`minatar_config`), not loaded as MuJoCo data")
     if agent_dir != AGENT_DIR and setting not in ("other_agent", "replay"):
         raise ValueError(f"`agent_dir` is read by the other_agent and replay cells only, not by {spec!r}: drop it")
     expert = load_expert(env)

@@ -111,6 +111,10 @@ class Config:
             bc, nbcu, iswbc, iswbc_paper, oracle, demodice, dwbc (``iswbc`` with ``default``).
         control_steps: policy gradient steps of the trained control cells.
         control_trained_seeds: seeds of the trained control cells.
+        minatar_dir: where ``MinAtar/GAME:SETTING`` cells of ``control_trained`` read their data
+            (``<dir>/<game>``, made by ``python -m recipes.atari.minatar``: ``control.minatar_command``);
+            they train the atari recipe's MinAtar policy at its benchmark's budget (10 000 steps at
+            batch 128, 20 greedy evaluation episodes), not ``control_steps``.
     """
 
     cells: list[str] = field(default_factory=lambda: list(FULL_CELLS))
@@ -132,6 +136,7 @@ class Config:
     control_methods: list[str] = field(default_factory=lambda: list(CONTROL_METHODS))
     control_steps: int = 6000
     control_trained_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    minatar_dir: str = control_data.MINATAR_DIR
 
 
 #: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
@@ -236,10 +241,13 @@ def run_trained(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
 
 
 def run_control(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any]:
-    """One (control cell, method, seed) trained by the MuJoCo recipe: the normalised return and, for
-    the weighting methods, their weights' quality."""
+    """One (control cell, method, seed) trained by the MuJoCo recipe (a MinAtar cell: the atari
+    recipe): the normalised return and, for the weighting methods, their weights' quality."""
     from recipes.mujoco.train import Config as MujocoConfig
     from recipes.mujoco.train import run
+
+    if control_data.is_minatar(cell):
+        return run_minatar(cell, method, seed, cfg)
 
     d = control_data.load(cell, seed)
     env = control_data.parse(cell)[0]
@@ -256,6 +264,34 @@ def run_control(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
         flat = torch.tensor([*w["expert"], *w["clean"], *w["corrupted"]])
         is_trusted = torch.arange(len(flat)) < n_e
         row |= report.weight_quality(flat, is_trusted, torch.arange(len(flat) - n_e) >= n_c)
+    return row
+
+
+def run_minatar(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any]:
+    """One (MinAtar cell, method, seed) trained by the atari recipe: the score normalised by the
+    random policy's (0%) and the trusted checkpoint's greedy score (100%), from the data's
+    ``scores.json``, and the weights' quality where the callback keeps weights."""
+    from recipes.atari.benchmark import reference_scores
+    from recipes.atari.train import run
+
+    acfg = control_data.minatar_config(cell, method, seed, cfg.default, cfg.minatar_dir)
+    res = run(acfg)
+    low, high = reference_scores(str(Path(acfg.data_dir).parent), acfg.game, acfg.expert_ckpt)
+    if low is None or high is None or high <= low:
+        raise ValueError(f"{acfg.data_dir}/scores.json should hold the random policy's score and checkpoint "
+                         f"{acfg.expert_ckpt}'s, the latter above the former; got {low} and {high}")  # fmt: skip
+    # Every checkpoint holds the same number of transitions (one slice of the DQN's frames each).
+    share = 1 / len(acfg.supplementary_ckpts) if acfg.setting == "noisy_expert" else 0.0
+    row: dict[str, Any] = {"suite": "control", "cell": cell, "method": method, "seed": seed,
+                           "score": (res["score"] - low) / (high - low), "return": res["score"], "noise_rate": share,
+                           "wall_s": res["train_s"], "union_size": res["union_size"]}  # fmt: skip
+    if acfg.setting == "noisy_expert":
+        row["corrupted_share"] = share
+    names = {"ess": "weights/ess", "mean_w_trusted": "weights/mean_expert", "mean_w_supplementary":
+             "weights/mean_supplementary", "mean_w_clean": "weights/mean_clean", "mean_w_corrupted":
+             "weights/mean_corrupted", "mass_corrupted": "weights/mass_corrupted",
+             "auc_clean_vs_corrupted": "weights/auc_clean_vs_corrupted"}  # fmt: skip
+    row |= {k: float(res[v]) for k, v in names.items() if v in res}
     return row
 
 
@@ -282,6 +318,13 @@ def slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "_", text)
 
 
+def _minatar_steps() -> int:
+    """The atari recipe's MinAtar budget, which the MinAtar cells train at."""
+    from recipes.atari.benchmark import MINATAR
+
+    return int(MINATAR["steps"])
+
+
 def grid(cfg: Config, out: Path) -> list[Cell]:
     """Every run of ``cfg`` as a grid cell, with the settings its result depends on."""
     learner = {k: v for k, v in asdict(cfg).items() if k in ("steps", "batch_size", "lr", "hidden")}
@@ -295,11 +338,15 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
                 cells.append(Cell(f"{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("trained", c, m, seed, cfg),
                                   {"cell": c, "method": m, "seed": seed, **learner, **est, **post}))  # fmt: skip
     for c in cfg.control_trained:
+        minatar = control_data.is_minatar(c)
+        steps = _minatar_steps() if minatar else cfg.control_steps
         for seed in cfg.control_trained_seeds:
             for m in cfg.control_methods:
+                if minatar and m == "oracle" and not c.endswith(":noisy_expert"):
+                    continue  # nothing corrupted to leave out
                 est = {"estimator": cfg.default} if m == "iswbc" else {}
                 cells.append(Cell(f"c_{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("control", c, m, seed, cfg),
-                                  {"cell": c, "method": m, "seed": seed, "steps": cfg.control_steps, **est}))  # fmt: skip
+                                  {"cell": c, "method": m, "seed": seed, "steps": steps, **est}))  # fmt: skip
     for c in cfg.control:
         for seed in cfg.control_seeds:
             for e in cfg.control_estimators:
@@ -327,7 +374,7 @@ def write_report(rows: list[dict[str, Any]], out: Path, header: str) -> str:
                   report.method_table(trained, cells, methods)]  # fmt: skip
     if control:
         c_methods = [m for m in CONTROL_METHODS if any(r["method"] == m for r in control)]
-        parts += ["## Trained control cells (MuJoCo): normalised return (%), mean ± SE over seeds (bold: the best "
+        parts += ["## Trained control cells (MuJoCo, MinAtar): normalised return (%), mean ± SE over seeds (bold: the best "
                   "non-oracle method)", report.wide_table(control, control_cells, c_methods),
                   "## Trained control cells: the weighting methods' weights beside",
                   report.method_table(control, control_cells, c_methods, "normalised return (%)",
@@ -375,6 +422,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             corruptions.parse(c)
         for c in [*cfg.control, *cfg.control_trained]:
             control_data.parse(c)
+        for c in cfg.control:
+            if control_data.is_minatar(c):
+                raise ValueError(f"{c} is a trained cell (its weights come from the policy's own training): "
+                                 "pass it in --control-trained, not --control")  # fmt: skip
         for m in cfg.control_methods:
             check_method(m, CONTROL_METHODS)
     except ValueError as err:
@@ -400,7 +451,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
     rows = sorted(({k: v for k, v in r.items() if k != "settings"} for r in rows), key=place)
     header = (f"# Robustness suite\n\nTrained cells: the digits recipe's learner, {', '.join(map(str, steps)) or '–'} "
-              f"steps; trained control cells: the MuJoCo recipe's policy, {', '.join(map(str, c_steps)) or '–'} steps; "
+              f"steps; trained control cells: the MuJoCo recipe's policy (MinAtar: the atari recipe's), "
+              f"{', '.join(map(str, c_steps)) or '–'} steps; "
               f"weight-only cells: `fit_weights`, raw ratios. {len(rows)} runs.")  # fmt: skip
     md = write_report(rows, out, header)
     print("\n" + md + f"\n\nwritten: {out / 'results.csv'}, {out / 'results.md'}, {out / 'paired.png'}")

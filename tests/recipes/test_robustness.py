@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -344,3 +346,48 @@ def test_paired_rows_break_a_tie_the_same_way_whatever_the_order_of_the_runs() -
     for order in (rows, rows[::-1]):
         (row,) = paired_rows(order, ["a@1"])
         assert (row["best_vs"], row["base_vs"]) == ("bc", "bc")
+
+
+def test_a_minatar_cell_trains_the_atari_recipes_policy_on_a_learning_dqns_replay(monkeypatch, tmp_path, capsys) -> None:  # noqa: ANN001
+    pytest.importorskip("minatar")
+    import json
+
+    from recipes.atari import benchmark
+    from recipes.atari.minatar import Config as DQNConfig
+    from recipes.atari.minatar import train
+    from recipes.robustness import control, run
+
+    assert control.parse("MinAtar/breakout:full_replay") == ("MinAtar/breakout", "full_replay", 1)
+    for bad in ("MinAtar/breakout:worse", "MinAtar/:full_replay", "MinAtar/breakout:noisy_expert:5"):
+        with pytest.raises(ValueError, match="MinAtar/breakout:full_replay"):
+            control.parse(bad)
+    cfg = run.Config(minatar_dir=str(tmp_path / "data"), default="factorised@steps=20@rounds=1")
+    with pytest.raises(FileNotFoundError, match=r"python -m recipes.atari.minatar --game breakout --frames 200000"):
+        run.run_control("MinAtar/breakout:full_replay", "nbcu", 0, cfg)
+    with pytest.raises(ValueError, match="atari recipe"):
+        control.load("MinAtar/breakout:full_replay", 0)
+    with pytest.raises(SystemExit):  # a MinAtar cell has no weight-only form
+        run.main(["--control", "MinAtar/breakout:full_replay", "--report-only", "--out", str(tmp_path)])
+    assert "pass it in --control-trained" in capsys.readouterr().err
+
+    train(DQNConfig(game="breakout", frames=240, checkpoints=3, buffer_size=200, batch_size=8, target_update=20,
+                    replay_start=50, eps_frames=100, eval_episodes=1, eval_max_steps=20, log_every=0),
+          str(tmp_path / "data" / "breakout"))  # fmt: skip
+    scores_path = tmp_path / "data" / "breakout" / "scores.json"
+    scores = json.loads(scores_path.read_text())
+    scores["random"]["mean"], scores["ckpt2"]["mean"] = 0.5, 2.5  # a known scale for the normalised score
+    scores_path.write_text(json.dumps(scores))
+    monkeypatch.setattr(benchmark, "MINATAR", dict(steps=3, batch_size=8, first=None, eval_episodes=1, eval_max_steps=20))
+    acfg = control.minatar_config("MinAtar/breakout:noisy_expert", "iswbc", 0, "auto", cfg.minatar_dir)
+    assert (acfg.expert_ckpt, acfg.supplementary_ckpts, acfg.noisy_ckpt, acfg.estimator) == (2, (0, 1), 1, "auto")
+    with pytest.raises(ValueError, match="noisy_expert only"):
+        control.minatar_config("MinAtar/breakout:full_replay", "oracle", 0, "auto", cfg.minatar_dir)
+    rows = {m: run.run_control("MinAtar/breakout:noisy_expert", m, 0, cfg) for m in ("nbcu", "iswbc")}
+    for m, row in rows.items():
+        assert row["suite"] == "control" and row["method"] == m and row["union_size"] == 240
+        assert row["score"] == pytest.approx((row["return"] - 0.5) / 2.0) and row["noise_rate"] == 0.5
+    assert 0 <= rows["iswbc"]["mass_corrupted"] <= 1 and 0 < rows["iswbc"]["ess"] <= 1
+    # the grid: no oracle where nothing is corrupted, the atari recipe's budget recorded
+    names = [c.name for c in run.grid(replace(cfg, cells=[], control=[], control_trained_seeds=[0], control_trained=[
+        "MinAtar/breakout:full_replay", "MinAtar/breakout:noisy_expert"]), tmp_path)]  # fmt: skip
+    assert "c_MinAtar_breakout_noisy_expert-oracle-s0" in names and "c_MinAtar_breakout_full_replay-oracle-s0" not in names
