@@ -14,8 +14,8 @@ from lightning_iswbc.functional.weights import rank_auc
 __all__ = ["CONTINUOUS_DEFAULT", "DISCRETE_DEFAULT", "EPISODIC_DEFAULT", "LABEL_RATIO", "AutoEstimator", "LabelRatio"]
 
 #: What ``"auto"`` fits for discrete targets (labels, discrete actions): the held-out selection
-#: among the label ratio (``"labels"``), BC and NBCU, whichever trains the best classifier of
-#: held-out trusted samples (:class:`~lightning_iswbc.estimators.HeldOutSelection`).
+#: among the label ratio (``"labels"``), BC and the label ratio mixed half-and-half with NBCU,
+#: whichever trains the best classifier of held-out trusted samples (:class:`~lightning_iswbc.estimators.HeldOutSelection`).
 DISCRETE_DEFAULT = "select"
 #: The label ratio the selection offers: the factorised label-channel ratio. It assumes that the
 #: noise depends on the label only.
@@ -99,7 +99,7 @@ class AutoEstimator(RatioEstimator):
 
     Discrete targets (the context's target embedding has classes) get :data:`DISCRETE_DEFAULT`: the
     user's own held-out trusted samples choose among the label ratio (:class:`LabelRatio`, with its
-    input-shift test), BC and NBCU. Continuous targets with episode starts in the union (field
+    input-shift test), BC and that ratio mixed half-and-half with NBCU. Continuous targets with episode starts in the union (field
     ``is_init``) get :data:`EPISODIC_DEFAULT`, other continuous targets :data:`CONTINUOUS_DEFAULT`:
     there no held-out criterion tried agreed with returns, and a trusted trajectory covers a narrow
     slice of the states by design, so their estimators divide the state ratio out or ignore it.

@@ -114,7 +114,7 @@ class Config:
     """``iswbc``: the cross-fitted ratio estimator on the flattened frames, with options as
     ``make_estimator`` reads them (``factorised@steps=200@rounds=1``); the default is the
     factorised label ratio (classifier heads, label-noise channel), with which the tables were
-    measured; ``auto`` would add the held-out selection among it, BC and NBCU."""
+    measured; ``auto`` would add the held-out selection among it, BC and its mixture with NBCU."""
 
 
 # --------------------------------------------------------------------------- network

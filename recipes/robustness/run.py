@@ -1,22 +1,25 @@
 """The robustness suite: the library's default weighting on corruptions nobody tuned it on.
 
-Two kinds of cells:
+Three kinds of cells:
 
 - **trained** (digits, ``recipes/robustness/corruptions.py``): symmetric, pair-flip, two-class,
   instance-dependent noise, out-of-distribution rows, covariate shift with its true ratio known,
   10 / 100 / 1000 trusted samples. Each cell trains the digits recipe's learner (its ``Classifier``,
-  MLP 64-256-256-10, Adam 1e-3, batch 64) on six data selections: ``bc`` (trusted only), ``nbcu``
+  MLP 64-256-256-10, Adam 1e-3, batch 64) on these data selections: ``bc`` (trusted only), ``nbcu``
   (the union, weight 1), ``iswbc`` (the union weighted by ``DiscriminatorCallback`` with the
   library's default estimator, ``estimator="auto"``: on labels the held-out selection among the
-  label ratio, BC and NBCU), ``iswbc_labels`` (the same with the label ratio, ``"labels"``, so each
-  pick can be scored against the candidates' own runs), ``iswbc_defensive`` (the label ratio mixed
-  half-and-half with NBCU, ``"labels@defensive=0.5"``, a candidate one may add),
+  label ratio, BC and the label ratio mixed half-and-half with NBCU), ``iswbc_labels`` and
+  ``iswbc_defensive`` (the same with the label ratio, ``"labels"``, and with its mixture,
+  ``"labels@defensive=0.5"``: the selection's estimator candidates, so each pick can be scored
+  against the candidates' own runs),
   ``iswbc_paper`` (the same with the paper's in-sample discriminator on [pixels, one-hot label],
   fitted before training) and ``oracle``
   (trusted + the clean supplementary rows; it alone reads the corruption flags), and the baselines
   ``demodice`` (every row a one-step episode, ``γ = 0``, the union's inputs its initial states) and
   ``dwbc`` (the classifier's own log-likelihood in its discriminator), both as published otherwise.
   Both ISW-BC methods post-process their weights alike (capped at ``clip_max``, under ``delta`` dropped).
+- **trained control** (MuJoCo, and MinAtar on a learning DQN's replay: ``recipes/robustness/control.py``):
+  the MuJoCo and atari recipes' policies and methods, scored by normalised return;
 - **weight-only** (MuJoCo, ``recipes/robustness/control.py``), where training to a return costs
   too much here: each estimator's weights from ``fit_weights`` and their quality alone (ESS, the
   weight mass on corrupted samples, the clean-vs-corrupted AUC).
@@ -82,8 +85,8 @@ class Config:
     Attributes:
         cells: trained digits cells, ``kind[:rate][@n_trusted]`` (``recipes/robustness/corruptions.py``).
         methods: learners of the trained cells, a subset of bc, nbcu, iswbc, iswbc_labels and
-            iswbc_defensive (the estimators ``"labels"``, one of the default's candidates on labels,
-            and ``"labels@defensive=0.5"``, one a selection may add), iswbc_paper, oracle,
+            iswbc_defensive (the estimators ``"labels"`` and ``"labels@defensive=0.5"``, the
+            default's estimator candidates on labels), iswbc_paper, oracle,
             demodice (each row a one-step episode: ``done = 1``, ``γ = 0``, the union's inputs its
             initial states, so ``ν(x)`` divides the input ratio out of the cost network's), dwbc.
         seeds: seeds of the trained cells (the split, the corruption, the networks, the batches).
@@ -141,7 +144,7 @@ class Config:
 
 #: ``--quick``: what runs in <= 15 minutes on a 2-core CPU (fields the command line sets win).
 QUICK = {"cells": ["instance@100", "concentrated:0.6@100"], "seeds": [0, 1],
-         "methods": ["bc", "nbcu", "iswbc", "iswbc_labels", "oracle"],
+         "methods": ["bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_defensive", "oracle"],
          "control": ["Hopper-v5:noisy_expert", "Hopper-v5:worse"], "control_estimators": ["auto", "paper", "crossfit"],
          "control_seeds": [0], "control_trained": []}  # fmt: skip
 

@@ -78,8 +78,9 @@ class TrainConfig:
             trusted set takes several times fewer steps; this isolates that effect.
         estimator: ``iswbc`` only: the ratio estimator, as ``make_estimator`` reads it
             (``"auto"``: the callback's default, for labels the held-out selection among the
-            label ratio, BC and NBCU; ``"crossfit"`` or ``"factorised@marginal_power=1"`` also weigh
-            the inputs' distribution, for a trusted set whose images differ in style).
+            label ratio, BC and the label ratio's mixture with NBCU; ``"crossfit"`` or
+            ``"factorised@marginal_power=1"`` also weigh the inputs' distribution, for a trusted set
+            whose images differ in style).
         accelerator: Lightning accelerator (``"auto"``: a GPU when there is one).
         progress: Lightning's progress bar.
     """
