@@ -804,9 +804,29 @@ def test_selection_falls_back_to_bc_or_nbcu_by_the_held_out_trusted_samples() ->
     assert d["disc/selected/bc"] == 1.0 and d["disc/select/bc/logloss"] < d["disc/select/nbcu/logloss"]
     assert float(r.supplementary.max()) < 1e-9 and torch.allclose(r.trusted, torch.ones(40))
     assert {f"disc/select/{c}/{k}" for c in ("bc", "nbcu") for k in ("logloss", "brier", "error")} <= set(d)
+    # the standard error of each candidate's paired difference to the lowest: 0 for the lowest itself
+    assert d["disc/select/bc/logloss_se"] == 0.0 and 0 < d["disc/select/nbcu/logloss_se"] < float("inf")
     expert, supp = label_problem(n_e=6, flip=0.0)
     r = fit_weights(expert, supp, HeldOutSelection(("bc", "nbcu"), **cheap), target_embedding="onehot")
     assert r.diagnostics["disc/selected/nbcu"] == 1.0 and torch.allclose(r.weights, torch.ones(406))
+
+
+def test_selection_keeps_an_earlier_candidate_unless_a_later_one_beats_it_by_more_than_one_se() -> None:
+    """The candidates' order is a preference: the earliest within ``tie_se`` standard errors of the
+    lowest held-out score wins; ``tie_se=0`` is the lowest score."""
+    est = HeldOutSelection(("labels", "bc", "nbcu"))
+    est.scores_ = {"labels": {"logloss": 0.30, "logloss_se": 0.05}, "bc": {"logloss": 0.50, "logloss_se": 0.05},
+                   "nbcu": {"logloss": 0.27, "logloss_se": 0.0}}  # fmt: skip
+    assert est._best() == 0  # 0.03 better, under one SE of the paired difference (0.05)
+    est.scores_["labels"] = {"logloss": 0.40, "logloss_se": 0.05}
+    assert est._best() == 2  # 0.13 better: more than one SE
+    est.tie_se = 3.0
+    assert est._best() == 0
+    est.tie_se = 0.0
+    est.scores_["labels"] = {"logloss": 0.28, "logloss_se": 0.05}
+    assert est._best() == 2
+    with pytest.raises(ValueError, match="`tie_se` is a number of standard errors"):
+        HeldOutSelection(("bc", "nbcu"), tie_se=-1)
 
 
 def test_selection_scores_candidates_as_the_learner_meets_them() -> None:
@@ -898,7 +918,7 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
     assert float(w[12:].max()) == -30.0
     seen.clear()
     log_supp["value"] = 0.0  # now NBCU-like, against BC: not kept, so never fitted on everything
-    est = HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3)
+    est = HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, tie_se=0)
     est.fit(FitContext(union, target_embedding="onehot"))
     assert est.selected_ == "bc" and seen == [(68, 8)] * 3
     assert not any(k.startswith("disc/counting/") for k in est.diagnostics)
@@ -907,7 +927,7 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
         FitContext(union, target_embedding="onehot"))  # fmt: skip
     assert seen == [(72, 12)]
     seen.clear()  # a bound on the supplementary samples the per-fold fits see
-    HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, refit_supplementary=25).fit(
+    HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, refit_supplementary=25, tie_se=0).fit(
         FitContext(union, target_embedding="onehot"))  # fmt: skip
     assert seen == [(33, 8)] * 3
     with pytest.raises(ValueError, match="`refit_supplementary` should be a positive count or None"):

@@ -40,9 +40,14 @@ class HeldOutSelection(RatioEstimator):
     The trusted samples are split into ``folds`` parts. For every candidate ``c`` and fold ``k`` a
     small classifier (one member of one batched ensemble) trains on the union without fold ``k``'s
     trusted samples, drawn ∝ ``c``'s weights *as the learner will meet them* (the context's
-    ``postprocess``: clip, δ), and is scored on fold ``k``'s trusted samples. The candidate with the
-    lowest mean held-out score is kept; ties go to the earlier candidate. Diagnostics:
-    ``disc/select/<candidate>/<criterion>`` for every candidate and criterion,
+    ``postprocess``: clip, δ), and is scored on fold ``k``'s trusted samples. The order of the
+    candidates is a preference: the earliest candidate whose mean held-out score lies within
+    ``tie_se`` standard errors of the lowest one is kept (the standard error of the two candidates'
+    paired per-sample differences on the held-out trusted samples, as in the one-standard-error
+    rule of cross-validation), so a later candidate replaces an earlier one only where it is better
+    by more than the criterion's own noise. Diagnostics:
+    ``disc/select/<candidate>/<criterion>`` for every candidate and criterion (and
+    ``<criterion>_se``, the standard error of its paired difference to the lowest),
     ``disc/selected/<candidate>`` = 1, the kept candidate's own ``disc/...`` metrics, and the other
     candidates' as ``disc/<candidate>/...``.
 
@@ -80,6 +85,8 @@ class HeldOutSelection(RatioEstimator):
             by one fit on everything, ``folds`` times cheaper, but leaky on small trusted sets).
         refit_supplementary: at most this many supplementary samples in the per-fold fits (``None``:
             all of them); only with ``refit=True``.
+        tie_se: how many standard errors of the paired held-out difference a later candidate must
+            beat every earlier one by (0: the lowest mean score wins, ties to the earlier).
 
     Example:
         >>> HeldOutSelection(candidates=("nbcu", "crossfit")).name
@@ -91,7 +98,7 @@ class HeldOutSelection(RatioEstimator):
     def __init__(self, candidates: Sequence[str] = CANDIDATES, criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
                  lr: float = 1e-3, refit: bool = True,
-                 refit_supplementary: int | None = REFIT_SUPPLEMENTARY) -> None:  # fmt: skip
+                 refit_supplementary: int | None = REFIT_SUPPLEMENTARY, tie_se: float = 1.0) -> None:  # fmt: skip
         super().__init__()
         check_common(folds, steps, batch_size)
         candidates = tuple(candidates)
@@ -116,6 +123,9 @@ class HeldOutSelection(RatioEstimator):
             raise ValueError("`refit_supplementary` bounds the per-fold refits, which refit=False does not make: "
                              "drop it or set refit=True")  # fmt: skip
         self.refit, self.refit_supplementary = refit, refit_supplementary
+        if not tie_se >= 0:
+            raise ValueError(f"`tie_se` is a number of standard errors, 0 or more, got {tie_se}")
+        self.tie_se = float(tie_se)
         self.selected_: str | None = None
         self.scores_: dict[str, dict[str, float]] = {}
         self._inner: dict[str, RatioEstimator] = {}
@@ -167,9 +177,15 @@ class HeldOutSelection(RatioEstimator):
         return fitted[c]
 
     def _best(self) -> int:
-        """The candidate with the lowest score by the criterion; ties go to the earlier one."""
+        """The earliest candidate whose score by the criterion is within ``tie_se`` standard errors
+        of the lowest (``tie_se=0``: the lowest; ties go to the earlier one)."""
         ranked = [s[self.criterion] for s in self.scores_.values()]
-        return min(range(len(ranked)), key=lambda i: (ranked[i], i))
+        low = min(range(len(ranked)), key=lambda i: (ranked[i], i))
+        for i, c in enumerate(self.candidates[:low]):
+            gap = ranked[i] - ranked[low]  # +inf (or NaN) where candidate i trained no classifier
+            if gap <= self.tie_se * self.scores_[c][f"{self.criterion}_se"] and gap < float("inf"):
+                return i
+        return low
 
     def _folds(self, ctx: FitContext) -> tuple[Tensor, int]:
         """Folds 0..k-1 split the trusted samples; the supplementary ones are in fold k, which no
@@ -255,16 +271,21 @@ class HeldOutSelection(RatioEstimator):
         y = y.reshape(-1).long().to(logp.device)
         rows = fold[trusted].to(logp.device)
         cols = torch.arange(n_e, device=logp.device)
-        out: dict[str, dict[str, float]] = {}
+        per: dict[str, dict[str, Tensor]] = {}  # per candidate and criterion: each held-out trusted sample's score
         for i, c in enumerate(self.candidates):
             lp = logp[i * k + rows, cols]  # [n_e, C]: each trusted sample read by the member that left it out
-            p = lp.exp()
             onehot = nn.functional.one_hot(y, n_c).float()
-            out[c] = {"logloss": float(-lp.gather(1, y[:, None]).mean()),
-                      "brier": float(((p - onehot) ** 2).sum(1).mean()),
-                      "error": float((lp.argmax(1) != y).float().mean())}  # fmt: skip
+            per[c] = {"logloss": -lp.gather(1, y[:, None]).reshape(-1), "brier": ((lp.exp() - onehot) ** 2).sum(1),
+                      "error": (lp.argmax(1) != y).float()}  # fmt: skip
             if not usable[i]:
-                out[c] = dict.fromkeys(out[c], float("inf"))
+                per[c] = {m: torch.full_like(v, float("inf")) for m, v in per[c].items()}
+        out: dict[str, dict[str, float]] = {c: {m: float(v.mean()) for m, v in per[c].items()} for c in self.candidates}
+        for m in CRITERIA:  # the standard error of each candidate's paired difference to the lowest
+            low = min(self.candidates, key=lambda c: out[c][m])
+            for c in self.candidates:
+                d = per[c][m] - per[low][m]
+                finite = bool(torch.isfinite(d).all()) and len(d) > 1
+                out[c][f"{m}_se"] = float(d.std() / len(d) ** 0.5) if finite else float("inf")
         return out
 
     def state_dict(self) -> dict[str, Any]:
