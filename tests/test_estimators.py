@@ -812,9 +812,10 @@ def test_selection_falls_back_to_bc_or_nbcu_by_the_held_out_trusted_samples() ->
 
 
 def test_selection_keeps_an_earlier_candidate_unless_a_later_one_beats_it_by_more_than_one_se() -> None:
-    """The candidates' order is a preference: the earliest within ``tie_se`` standard errors of the
-    lowest held-out score wins; ``tie_se=0`` is the lowest score."""
-    est = HeldOutSelection(("labels", "bc", "nbcu"))
+    """With ``tie_se`` the candidates' order is a preference: the earliest within ``tie_se`` standard
+    errors of the lowest held-out score wins; ``tie_se=0`` (the default) is the lowest score."""
+    assert HeldOutSelection(("labels", "bc", "nbcu")).tie_se == 0.0  # the lowest score, by default
+    est = HeldOutSelection(("labels", "bc", "nbcu"), tie_se=1.0)
     est.scores_ = {"labels": {"logloss": 0.30, "logloss_se": 0.05}, "bc": {"logloss": 0.50, "logloss_se": 0.05},
                    "nbcu": {"logloss": 0.27, "logloss_se": 0.0}}  # fmt: skip
     assert est._best() == 0  # 0.03 better, under one SE of the paired difference (0.05)
@@ -918,7 +919,7 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
     assert float(w[12:].max()) == -30.0
     seen.clear()
     log_supp["value"] = 0.0  # now NBCU-like, against BC: not kept, so never fitted on everything
-    est = HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, tie_se=0)
+    est = HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3)
     est.fit(FitContext(union, target_embedding="onehot"))
     assert est.selected_ == "bc" and seen == [(68, 8)] * 3
     assert not any(k.startswith("disc/counting/") for k in est.diagnostics)
@@ -927,7 +928,7 @@ def test_selection_refit_fits_each_estimator_candidate_without_each_folds_truste
         FitContext(union, target_embedding="onehot"))  # fmt: skip
     assert seen == [(72, 12)]
     seen.clear()  # a bound on the supplementary samples the per-fold fits see
-    HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, refit_supplementary=25, tie_se=0).fit(
+    HeldOutSelection(("counting", "bc"), steps=30, hidden_sizes=(8,), folds=3, refit_supplementary=25).fit(
         FitContext(union, target_embedding="onehot"))  # fmt: skip
     assert seen == [(33, 8)] * 3
     with pytest.raises(ValueError, match="`refit_supplementary` should be a positive count or None"):

@@ -40,12 +40,14 @@ class HeldOutSelection(RatioEstimator):
     The trusted samples are split into ``folds`` parts. For every candidate ``c`` and fold ``k`` a
     small classifier (one member of one batched ensemble) trains on the union without fold ``k``'s
     trusted samples, drawn ∝ ``c``'s weights *as the learner will meet them* (the context's
-    ``postprocess``: clip, δ), and is scored on fold ``k``'s trusted samples. The order of the
-    candidates is a preference: the earliest candidate whose mean held-out score lies within
-    ``tie_se`` standard errors of the lowest one is kept (the standard error of the two candidates'
-    paired per-sample differences on the held-out trusted samples, as in the one-standard-error
-    rule of cross-validation), so a later candidate replaces an earlier one only where it is better
-    by more than the criterion's own noise. Diagnostics:
+    ``postprocess``: clip, δ), and is scored on fold ``k``'s trusted samples. The candidate with the
+    lowest mean held-out score is kept, ties to the earlier one; with ``tie_se > 0`` the order of the
+    candidates is a preference: the earliest whose score lies within ``tie_se`` standard errors of
+    the lowest is kept (the standard error of the two candidates' paired per-sample differences, as
+    in the one-standard-error rule of cross-validation). Off by default: the held-out log-loss of a
+    classifier trained on noisy labels is heavy-tailed, so its standard error is often as large as
+    the gap between candidates, and the rule then keeps a worse earlier one (``docs/decisions.md``).
+    Diagnostics:
     ``disc/select/<candidate>/<criterion>`` for every candidate and criterion (and
     ``<criterion>_se``, the standard error of its paired difference to the lowest),
     ``disc/selected/<candidate>`` = 1, the kept candidate's own ``disc/...`` metrics, and the other
@@ -86,7 +88,8 @@ class HeldOutSelection(RatioEstimator):
         refit_supplementary: at most this many supplementary samples in the per-fold fits (``None``:
             all of them); only with ``refit=True``.
         tie_se: how many standard errors of the paired held-out difference a later candidate must
-            beat every earlier one by (0: the lowest mean score wins, ties to the earlier).
+            beat every earlier one by (0: the lowest mean score wins, ties to the earlier; 1: the
+            one-standard-error rule).
 
     Example:
         >>> HeldOutSelection(candidates=("nbcu", "crossfit")).name
@@ -98,7 +101,7 @@ class HeldOutSelection(RatioEstimator):
     def __init__(self, candidates: Sequence[str] = CANDIDATES, criterion: str = "logloss",
                  folds: int = 4, steps: int = 1000, batch_size: int = 64, hidden_sizes: Sequence[int] = (256, 256),
                  lr: float = 1e-3, refit: bool = True,
-                 refit_supplementary: int | None = REFIT_SUPPLEMENTARY, tie_se: float = 1.0) -> None:  # fmt: skip
+                 refit_supplementary: int | None = REFIT_SUPPLEMENTARY, tie_se: float = 0.0) -> None:  # fmt: skip
         super().__init__()
         check_common(folds, steps, batch_size)
         candidates = tuple(candidates)
