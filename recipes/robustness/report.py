@@ -164,6 +164,8 @@ def paired_table(pairs: Sequence[dict[str, Any]]) -> tuple[str, list[str]]:
 
 #: The selection's candidates and the suite methods whose runs give each one's true score.
 CANDIDATE_METHODS = {"labels": "iswbc_labels", "labels@defensive=0.5": "iswbc_defensive", "bc": "bc", "nbcu": "nbcu"}
+#: Shorter names of candidates in the selection table.
+SHORT = {"labels@defensive=0.5": "labels+nbcu"}
 
 
 def selection_table(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> tuple[str, list[str]]:
@@ -189,7 +191,7 @@ def selection_table(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> tup
             if chosen is None or len(true) < len(cand):
                 continue
             best = max(true.values())
-            picks.append(chosen)
+            picks.append(SHORT.get(chosen, chosen))
             cell_regret.append(best - true[chosen])
             hits += true[chosen] >= best
             regrets.append(best - true[chosen])
@@ -197,7 +199,7 @@ def selection_table(rows: Sequence[dict[str, Any]], cells: Sequence[str]) -> tup
             continue
         body.append([cell, ", ".join(picks), f"{sum(x == 0 for x in cell_regret)}/{len(picks)}",
                      f"{statistics.fmean(cell_regret):.1f}",
-                     ", ".join(f"{k} {statistics.fmean(v):.2f}" for k, v in crit.items())])  # fmt: skip
+                     ", ".join(f"{SHORT.get(k, k)} {statistics.fmean(v):.2f}" for k, v in crit.items())])  # fmt: skip
     text = markdown(["cell", "picked (per seed)", "hits", "regret (points)", "held-out trusted log-loss"], body)
     lines = [] if not regrets else [
         f"Hit rate {hits} of {len(regrets)} (cell, seed) pairs; regret {statistics.fmean(regrets):.1f} points on "
