@@ -117,7 +117,8 @@ class Config:
         minatar_dir: where ``MinAtar/GAME:SETTING`` cells of ``control_trained`` read their data
             (``<dir>/<game>``, made by ``python -m recipes.atari.minatar``: ``control.minatar_command``);
             they train the atari recipe's MinAtar policy at its benchmark's budget (10 000 steps at
-            batch 128, 20 greedy evaluation episodes), not ``control_steps``.
+            batch 128, 20 greedy evaluation episodes), not ``control_steps`` (refused where every
+            trained control cell is a MinAtar one, as ``minatar_dir`` is where none is).
     """
 
     cells: list[str] = field(default_factory=lambda: list(FULL_CELLS))
@@ -279,11 +280,11 @@ def run_minatar(cell: str, method: str, seed: int, cfg: Config) -> dict[str, Any
     from recipes.atari.train import run
 
     acfg = control_data.minatar_config(cell, method, seed, cfg.default, cfg.minatar_dir)
-    res = run(acfg)
     low, high = reference_scores(str(Path(acfg.data_dir).parent), acfg.game, acfg.expert_ckpt)
-    if low is None or high is None or high <= low:
+    if low is None or high is None or high <= low:  # checked before training, not after it
         raise ValueError(f"{acfg.data_dir}/scores.json should hold the random policy's score and checkpoint "
                          f"{acfg.expert_ckpt}'s, the latter above the former; got {low} and {high}")  # fmt: skip
+    res = run(acfg)
     # Every checkpoint holds the same number of transitions (one slice of the DQN's frames each).
     share = 1 / len(acfg.supplementary_ckpts) if acfg.setting == "noisy_expert" else 0.0
     row: dict[str, Any] = {"suite": "control", "cell": cell, "method": method, "seed": seed,
@@ -346,7 +347,7 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
         steps = _minatar_steps() if minatar else cfg.control_steps
         for seed in cfg.control_trained_seeds:
             for m in cfg.control_methods:
-                if minatar and m == "oracle" and not c.endswith(":noisy_expert"):
+                if minatar and m == "oracle" and control_data.parse(c)[1] != "noisy_expert":
                     continue  # nothing corrupted to leave out
                 est = {"estimator": cfg.default} if m == "iswbc" else {}
                 cells.append(Cell(f"c_{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("control", c, m, seed, cfg),
@@ -416,6 +417,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         flags = ", ".join("--" + k.replace("_", "-") for k in unread)
         cli.error(f"{flags} configure the trained control cells, and there are none (--control-trained is empty"
                   f"{' under --quick' if mode.quick else ''}): add --control-trained ENV:SETTING or drop them")  # fmt: skip
+    minatar = [c for c in cfg.control_trained if control_data.is_minatar(c)]
+    if "minatar_dir" in given and not minatar:
+        cli.error("--minatar-dir is read by the MinAtar/GAME:SETTING cells of --control-trained, and there are none: "
+                  "add one or drop it")  # fmt: skip
+    if "control_steps" in given and cfg.control_trained and len(minatar) == len(cfg.control_trained):
+        cli.error("--control-steps is the MuJoCo cells' budget, and every --control-trained cell is a MinAtar one "
+                  "(they train at the atari recipe's MinAtar budget): drop it or add a MuJoCo cell")  # fmt: skip
     if cfg.paper_input not in ("classifier", "pixels"):
         cli.error(f"--paper-input should be 'classifier' or 'pixels', got {cfg.paper_input!r}")
     for m in cfg.methods:

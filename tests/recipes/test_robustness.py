@@ -369,6 +369,12 @@ def test_a_minatar_cell_trains_the_atari_recipes_policy_on_a_learning_dqns_repla
     with pytest.raises(SystemExit):  # a MinAtar cell has no weight-only form
         run.main(["--control", "MinAtar/breakout:full_replay", "--report-only", "--out", str(tmp_path)])
     assert "pass it in --control-trained" in capsys.readouterr().err
+    for flags, message in ((["--control-trained", "", "--minatar-dir", "x"], "--minatar-dir is read by"),  # read by none
+                           (["--control-trained", "MinAtar/breakout:full_replay", "--control-steps", "10"],
+                            "--control-steps is the MuJoCo cells' budget")):  # fmt: skip
+        with pytest.raises(SystemExit):
+            run.main([*flags, "--report-only", "--out", str(tmp_path)])
+        assert message in capsys.readouterr().err
 
     train(DQNConfig(game="breakout", frames=240, checkpoints=3, buffer_size=200, batch_size=8, target_update=20,
                     replay_start=50, eps_frames=100, eval_episodes=1, eval_max_steps=20, log_every=0),
