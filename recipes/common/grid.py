@@ -46,12 +46,16 @@ class Cell:
         label: what the progress bar and the log line call it.
         args: positional arguments of the run function (picklable).
         settings: everything its result depends on (JSON-able), checked on resume.
+        cost: its expected run time relative to the grid's other cells; with ``jobs`` > 1 the
+            costliest start first (longest first: no long run left to start last, alone). It
+            orders the runs only: results and their order do not depend on it.
     """
 
     name: str
     label: str
     args: tuple[Any, ...]
     settings: dict[str, Any] = field(default_factory=dict)
+    cost: float = 1.0
 
 
 def _path(out: Path, cell: Cell) -> Path:
@@ -187,6 +191,7 @@ def run_grid(cells: Sequence[Cell], fn: Callable[..., dict[str, Any]], out: str 
                     with bar.run(c.label):
                         show(c, *_call(_work, fn, c.args, c.settings, str(_path(out, c)), verbose))
             else:
+                todo = sorted(todo, key=lambda c: -c.cost)  # stable: equal costs keep the grid's order
                 ctx = mp.get_context("spawn")
                 with _terminate_raises(), ctx.Pool(jobs, maxtasksperchild=1) as pool:
                     handles = [pool.apply_async(_work, (fn, c.args, c.settings, str(_path(out, c)), verbose)) for c in todo]

@@ -71,6 +71,9 @@ METHODS = ("bc", "nbcu", "iswbc", "iswbc_labels", "iswbc_defensive", "iswbc_pape
 CANDIDATE_ESTIMATORS = {m: c for c, m in report.CANDIDATE_METHODS.items() if c not in ("bc", "nbcu")}
 #: Learners of the trained control cells: every method of the recipes' one factory.
 CONTROL_METHODS = ALL_METHODS
+#: A run's rough time relative to BC's on a digits cell (measured here), which orders ``--jobs`` only: the
+#: default's selection fits every candidate; a trained control cell trains a policy, weight-only cells are fits.
+_COST = {"iswbc": 30.0, "iswbc_defensive": 15.0, "iswbc_labels": 7.0, "iswbc_paper": 5.0}
 FULL_CELLS = ("symmetric:0.4@100", "pairflip:0.45@100", "concentrated:0.6@100", "instance@100", "ood:0.3@100",
               "covariate@100", "symmetric:0.4@10", "symmetric:0.4@1000", "instance@10", "instance@1000")  # fmt: skip
 FULL_CONTROL = tuple(f"{env}:{s}" for env in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5")
@@ -341,7 +344,8 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
                        "iswbc_paper": {"estimator": cfg.paper, "paper_input": cfg.paper_input}}.get(m, {})  # fmt: skip
                 post = {"clip_max": cfg.clip_max, "delta": cfg.delta} if est else {}
                 cells.append(Cell(f"{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("trained", c, m, seed, cfg),
-                                  {"cell": c, "method": m, "seed": seed, **learner, **est, **post}))  # fmt: skip
+                                  {"cell": c, "method": m, "seed": seed, **learner, **est, **post},
+                                  _COST.get(m, 1.0)))  # fmt: skip
     for c in cfg.control_trained:
         minatar = control_data.is_minatar(c)
         steps = _minatar_steps() if minatar else cfg.control_steps
@@ -351,12 +355,13 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
                     continue  # nothing corrupted to leave out
                 est = {"estimator": cfg.default} if m == "iswbc" else {}
                 cells.append(Cell(f"c_{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("control", c, m, seed, cfg),
-                                  {"cell": c, "method": m, "seed": seed, "steps": steps, **est}))  # fmt: skip
+                                  {"cell": c, "method": m, "seed": seed, "steps": steps, **est},
+                                  20.0 * _COST.get(m, 1.0)))  # fmt: skip
     for c in cfg.control:
         for seed in cfg.control_seeds:
             for e in cfg.control_estimators:
                 cells.append(Cell(f"w_{slug(c)}-{slug(e)}-s{seed}", f"{c} weights {e} seed {seed}",
-                                  ("weights", c, e, seed), {"cell": c, "estimator": e, "seed": seed}))  # fmt: skip
+                                  ("weights", c, e, seed), {"cell": c, "estimator": e, "seed": seed}, 2.0))  # fmt: skip
     return cells
 
 

@@ -137,9 +137,13 @@ def test_grid_resumes_refuses_mixing_and_runs_in_processes(tmp_path: Path, capsy
     assert "0 runs to do, 2 done already" in (run_grid(grown, _square, tmp_path, progress=False), capsys.readouterr().out)[1]
     with pytest.raises(MixedGridError, match=r"other settings \(train=\{'lr': 0.1\}\) than this grid's \(train=\{'lr': 0.2"):
         run_grid([Cell("n0", "n=0", (0,), {"train": {"lr": 0.2, "estimator": "auto"}})], _square, tmp_path, progress=False)
-    more = [*cells, Cell("x3", "x=3", (3,), {"scale": 1}), Cell("x4", "x=4", (4,), {"scale": 1})]
+    # In processes the costliest cell starts first; the rows keep the grid's order.
+    more = [*cells, Cell("x3", "x=3", (3,), {"scale": 1}), Cell("x4", "x=4", (4,), {"scale": 1}, cost=5.0)]
+    capsys.readouterr()
     rows, failed = run_grid(more, _square, tmp_path, jobs=2, progress=False)
     assert failed == 0 and [r["y"] for r in rows] == [0, 1, 4, 9, 16]
+    said = capsys.readouterr().out
+    assert said.index("x=4: done") < said.index("x=3: done")
     rows, failed = run_grid([Cell("bad", "bad", ("s",), {})], _square, tmp_path, progress=False)
     assert failed == 1 and rows == [] and "bad: FAILED TypeError" in capsys.readouterr().out
 
