@@ -135,7 +135,8 @@ def minatar_config(spec: str, method: str, seed: int, estimator: str, data_dir: 
     """The atari recipe's ``Config`` of one MinAtar cell's run: its benchmark's MinAtar budget
     (``recipes.atari.benchmark.MINATAR``), the last checkpoint trusted, the earlier ones
     supplementary, the one before the last made noisy under ``noisy_expert``; ``estimator`` is
-    ``iswbc``'s.
+    ``iswbc``'s. No method has an L2 term on the policy (the recipe adds one to its ISW-BC runs
+    only, as the published code): the suite compares weightings on one learner.
 
     Raises:
         FileNotFoundError: the game's data are not in ``data_dir`` (the message has the command).
@@ -160,7 +161,7 @@ def minatar_config(spec: str, method: str, seed: int, estimator: str, data_dir: 
         raise ValueError(f"{scores.parent} holds one checkpoint: the suite needs a trusted one and earlier ones")
     return AtariConfig(game=game, suite="minatar", data_dir=str(scores.parent), setting=setting, method=method,
                        seed=seed, expert_ckpt=last, supplementary_ckpts=tuple(range(last)), noisy_ckpt=last - 1,
-                       estimator=estimator if method == "iswbc" else "factorised", **MINATAR)  # fmt: skip
+                       estimator=estimator if method == "iswbc" else "factorised", iswbc_l2=0.0, **MINATAR)  # fmt: skip
 
 
 def weaker(expert: Any, sigma: float, seed: int, draw: int = 0) -> Any:

@@ -354,6 +354,8 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
                 if minatar and m == "oracle" and control_data.parse(c)[1] != "noisy_expert":
                     continue  # nothing corrupted to leave out
                 est = {"estimator": cfg.default} if m == "iswbc" else {}
+                if minatar:
+                    est["iswbc_l2"] = 0.0  # one learner for every method (control.minatar_config)
                 cells.append(Cell(f"c_{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("control", c, m, seed, cfg),
                                   {"cell": c, "method": m, "seed": seed, "steps": steps, **est},
                                   20.0 * _COST.get(m, 1.0)))  # fmt: skip

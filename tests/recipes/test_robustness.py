@@ -386,6 +386,10 @@ def test_a_minatar_cell_trains_the_atari_recipes_policy_on_a_learning_dqns_repla
     monkeypatch.setattr(benchmark, "MINATAR", dict(steps=3, batch_size=8, first=None, eval_episodes=1, eval_max_steps=20))
     acfg = control.minatar_config("MinAtar/breakout:noisy_expert", "iswbc", 0, "auto", cfg.minatar_dir)
     assert (acfg.expert_ckpt, acfg.supplementary_ckpts, acfg.noisy_ckpt, acfg.estimator) == (2, (0, 1), 1, "auto")
+    assert acfg.iswbc_l2 == 0.0  # one learner for every method: no ISW-BC-only L2 term
+    minatar_cells = [c for c in run.grid(run.Config(control_trained=["MinAtar/breakout:full_replay"]), tmp_path)
+                     if c.name.startswith("c_MinAtar")]  # fmt: skip
+    assert minatar_cells and all(c.settings["iswbc_l2"] == 0.0 for c in minatar_cells)
     with pytest.raises(ValueError, match="noisy_expert only"):
         control.minatar_config("MinAtar/breakout:full_replay", "oracle", 0, "auto", cfg.minatar_dir)
     rows = {m: run.run_control("MinAtar/breakout:noisy_expert", m, 0, cfg) for m in ("nbcu", "iswbc")}
