@@ -187,7 +187,8 @@ def weight_metrics(weights: Tensor, is_expert: Tensor, is_corrupted: Tensor | No
     ``weights/auc_expert_vs_supplementary`` is how well the weights rank trusted above supplementary
     samples; with known corruption, ``weights/auc_clean_vs_corrupted`` is how well they rank clean
     supplementary samples above corrupted ones, and ``weights/mass_corrupted`` the share of the
-    supplementary samples' total weight that corrupted ones carry.
+    supplementary samples' total weight that corrupted ones carry (0 where the supplementary samples
+    carry under ``1e-9`` of the union's weight, as BC's weights do: a share of nothing is no mass).
     """
     w = weights.detach().float().cpu()
     is_e = is_expert.cpu()
@@ -206,7 +207,8 @@ def weight_metrics(weights: Tensor, is_expert: Tensor, is_corrupted: Tensor | No
             out["weights/mean_clean"] = float(w[supp & ~bad].mean())
             out["weights/mean_corrupted"] = float(w[bad].mean())
             out["weights/auc_clean_vs_corrupted"] = float(binary_auroc(w[supp], (~bad[supp]).long()))
-            out["weights/mass_corrupted"] = float(w[bad].sum() / w[supp].sum().clamp_min(1e-30))
+            carried = float(w[supp].sum()) > 1e-9 * float(w.sum())
+            out["weights/mass_corrupted"] = float(w[bad].sum() / w[supp].sum()) if carried else 0.0
     return out
 
 

@@ -811,6 +811,17 @@ def test_selection_falls_back_to_bc_or_nbcu_by_the_held_out_trusted_samples() ->
     assert r.diagnostics["disc/selected/nbcu"] == 1.0 and torch.allclose(r.weights, torch.ones(406))
 
 
+def test_weight_metrics_put_no_mass_on_corrupted_samples_where_the_supplementary_part_carries_none() -> None:
+    from lightning_iswbc.fit import weight_metrics
+
+    is_e = torch.arange(10) < 4
+    bad = (torch.arange(10) >= 4) & (torch.arange(10) < 6)
+    bc_like = torch.where(is_e, 1.0, math.exp(-30))  # the "bc" candidate's weights without a δ cut
+    assert weight_metrics(bc_like, is_e, bad)["weights/mass_corrupted"] == 0.0
+    flat = torch.ones(10)
+    assert weight_metrics(flat, is_e, bad)["weights/mass_corrupted"] == pytest.approx(2 / 6)
+
+
 def test_selection_keeps_an_earlier_candidate_unless_a_later_one_beats_it_by_more_than_one_se() -> None:
     """With ``tie_se`` the candidates' order is a preference: the earliest within ``tie_se`` standard
     errors of the lowest held-out score wins; ``tie_se=0`` (the default) is the lowest score."""
