@@ -207,8 +207,8 @@ def weight_metrics(weights: Tensor, is_expert: Tensor, is_corrupted: Tensor | No
             out["weights/mean_clean"] = float(w[supp & ~bad].mean())
             out["weights/mean_corrupted"] = float(w[bad].mean())
             out["weights/auc_clean_vs_corrupted"] = float(binary_auroc(w[supp], (~bad[supp]).long()))
-            carried = float(w[supp].sum()) > 1e-9 * float(w.sum())
-            out["weights/mass_corrupted"] = float(w[bad].sum() / w[supp].sum()) if carried else 0.0
+            supp_mass = float(w[supp].sum())
+            out["weights/mass_corrupted"] = float(w[bad].sum()) / supp_mass if supp_mass > 1e-9 * float(w.sum()) else 0.0
     return out
 
 

@@ -56,6 +56,9 @@ MINATAR_SETTINGS = ("full_replay", "noisy_expert")
 MINATAR_DIR = "runs/robustness_minatar"
 #: The suite's MinAtar data: a DQN trained for this many frames, written as this many checkpoints.
 MINATAR_FRAMES, MINATAR_CHECKPOINTS = 200_000, 4
+#: The policy's L2 coefficient in every MinAtar cell's run, whatever the method (the atari recipe adds
+#: one to its ISW-BC runs only, as the published code): the suite compares weightings on one learner.
+MINATAR_POLICY_L2 = 0.0
 #: Where ``other_agent`` and ``replay`` read the second agent (``<env>.npz``) and its training's
 #: replay (``<env>_replay.hdf5``).
 AGENT_DIR = "runs/robustness_agent"
@@ -135,8 +138,7 @@ def minatar_config(spec: str, method: str, seed: int, estimator: str, data_dir: 
     """The atari recipe's ``Config`` of one MinAtar cell's run: its benchmark's MinAtar budget
     (``recipes.atari.benchmark.MINATAR``), the last checkpoint trusted, the earlier ones
     supplementary, the one before the last made noisy under ``noisy_expert``; ``estimator`` is
-    ``iswbc``'s. No method has an L2 term on the policy (the recipe adds one to its ISW-BC runs
-    only, as the published code): the suite compares weightings on one learner.
+    ``iswbc``'s. Every method's policy has the L2 coefficient :data:`MINATAR_POLICY_L2`.
 
     Raises:
         FileNotFoundError: the game's data are not in ``data_dir`` (the message has the command).
@@ -161,7 +163,8 @@ def minatar_config(spec: str, method: str, seed: int, estimator: str, data_dir: 
         raise ValueError(f"{scores.parent} holds one checkpoint: the suite needs a trusted one and earlier ones")
     return AtariConfig(game=game, suite="minatar", data_dir=str(scores.parent), setting=setting, method=method,
                        seed=seed, expert_ckpt=last, supplementary_ckpts=tuple(range(last)), noisy_ckpt=last - 1,
-                       estimator=estimator if method == "iswbc" else "factorised", iswbc_l2=0.0, **MINATAR)  # fmt: skip
+                       estimator=estimator if method == "iswbc" else "factorised", iswbc_l2=MINATAR_POLICY_L2,
+                       **MINATAR)  # fmt: skip
 
 
 def weaker(expert: Any, sigma: float, seed: int, draw: int = 0) -> Any:

@@ -355,7 +355,7 @@ def grid(cfg: Config, out: Path) -> list[Cell]:
                     continue  # nothing corrupted to leave out
                 est = {"estimator": cfg.default} if m == "iswbc" else {}
                 if minatar:
-                    est["iswbc_l2"] = 0.0  # one learner for every method (control.minatar_config)
+                    est["iswbc_l2"] = control_data.MINATAR_POLICY_L2  # what control.minatar_config trains with
                 cells.append(Cell(f"c_{slug(c)}-{m}-s{seed}", f"{c} {m} seed {seed}", ("control", c, m, seed, cfg),
                                   {"cell": c, "method": m, "seed": seed, "steps": steps, **est},
                                   20.0 * _COST.get(m, 1.0)))  # fmt: skip
