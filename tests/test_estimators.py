@@ -187,6 +187,28 @@ def test_factorised_finds_label_noise_and_reports_honest_diagnostics(channel: bo
         assert restored.channel_matrix is not None and torch.equal(restored.channel_matrix, est.channel_matrix)
 
 
+def test_factorised_repeats_average_the_fits_of_different_fold_splits() -> None:
+    """Repeated cross-fitting: the log-ratio of ``repeats=2`` is the mean of two single-split fits, and
+    split ``r`` of the first fit has the seeds of the ``r``-th single fit (``repeats=1`` is unchanged)."""
+    expert, supp, bad = label_noise_problem(n_e=40, n_s=200)
+    kw = {"folds": 4, "steps": 60, "refine_steps": 60, "rounds": 1, "batch_size": 32, "hidden_sizes": (16,)}
+    single = FactorisedClassifierRatio(**kw)
+    first = fit_weights(expert, supp, single, bad=bad, target_embedding="onehot", num_classes=2)
+    loss_first, clean_first = single.round_logloss, single.diagnostics["disc/channel_clean_fraction"]
+    second = fit_weights(expert, supp, single, bad=bad, target_embedding="onehot", num_classes=2)  # the next split's seeds
+    assert not torch.allclose(first.log_ratio, second.log_ratio)
+    both = FactorisedClassifierRatio(**kw, repeats=2)
+    avg = fit_weights(expert, supp, both, bad=bad, target_embedding="onehot", num_classes=2)
+    torch.testing.assert_close(avg.log_ratio, (first.log_ratio + second.log_ratio) / 2)
+    assert both.diagnostics["disc/repeats"] == 2.0
+    clean = (clean_first + single.diagnostics["disc/channel_clean_fraction"]) / 2
+    assert both.diagnostics["disc/channel_clean_fraction"] == pytest.approx(clean)
+    assert both.round_logloss == pytest.approx([(a + b) / 2 for a, b in zip(loss_first, single.round_logloss)])
+    for bad_value in (0, 1.5, True):
+        with pytest.raises(ValueError, match="repeats"):
+            FactorisedClassifierRatio(repeats=bad_value)  # type: ignore[arg-type]
+
+
 def pair_flip_with_an_untrusted_mode(seed: int = 0, n_e: int = 60,
                                      n_s: int = 900) -> tuple[dict, dict, torch.Tensor, torch.Tensor]:  # fmt: skip
     """Three classes on a line; half of class 0 sits in a second mode above class 1 where no trusted

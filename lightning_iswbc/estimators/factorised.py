@@ -74,6 +74,12 @@ class FactorisedClassifierRatio(RatioEstimator):
             rounds are weighted (weighted refits suit label-independent flips, forward refits
             systematic ones; ``docs/decisions.md``).
         marginal: keyword arguments of that marginal :class:`CrossFitDiscriminator`.
+        repeats: repeated cross-fitting: the whole fit (round 0 and every round) is run on this
+            many fold splits, each with its own initialisations and draws, and the log-ratio is
+            their mean (a geometric mean of the weights: a sample keeps its weight only where
+            every split finds its label plausible). Each split costs one fit; the diagnostics are
+            the splits' means, :attr:`round_logloss` per round too, :attr:`refined` the first
+            split's and :attr:`channel_matrix` the mean of the splits' channels.
     """
 
     name = "factorised"
@@ -82,7 +88,7 @@ class FactorisedClassifierRatio(RatioEstimator):
                  hidden_sizes: Sequence[int] = (256, 256), lr: float = 1e-3, weight_decay: float = 0.0,
                  select_below: float = 0.5, clip: float = 10.0, marginal_power: float = 0.0,
                  calibrate: bool = False, channel: bool = True, refine: str | None = None,
-                 marginal: dict[str, Any] | None = None) -> None:  # fmt: skip
+                 marginal: dict[str, Any] | None = None, repeats: int = 1) -> None:  # fmt: skip
         super().__init__()
         refine = refine or ("auto" if channel else "weighted")
         if refine not in ("auto", "forward", "weighted"):
@@ -91,6 +97,8 @@ class FactorisedClassifierRatio(RatioEstimator):
             raise ValueError(f"`refine={refine!r}` reads the union's labels through the label-noise channel; "
                              "with `channel=False` use `refine='weighted'`")  # fmt: skip
         check_common(folds, steps, batch_size)
+        if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+            raise ValueError(f"`repeats` (fold splits averaged) should be an integer >= 1, got {repeats!r}")
         if rounds < 0 or refine_steps < 1:
             raise ValueError(f"`rounds` should be >= 0 and `refine_steps` >= 1, got {rounds} and {refine_steps}")
         if not 0.0 <= marginal_power <= 1.0:
@@ -101,7 +109,7 @@ class FactorisedClassifierRatio(RatioEstimator):
         self.folds, self.steps, self.refine_steps, self.rounds = folds, steps, refine_steps, rounds
         self.batch_size, self.hidden_sizes, self.lr, self.weight_decay = batch_size, tuple(hidden_sizes), lr, weight_decay
         self.select_below, self.clip, self.marginal_power = select_below, clip, marginal_power
-        self.calibrate, self.channel, self.refine = calibrate, channel, refine
+        self.calibrate, self.channel, self.refine, self.repeats = calibrate, channel, refine, repeats
         self.channel_matrix: Tensor | None = None
         self._label_counts: Tensor | None = None  # the union's label counts, read by the channel's first pass
         self.temperatures = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
@@ -167,10 +175,34 @@ class FactorisedClassifierRatio(RatioEstimator):
         if ctx.num_classes is None:
             raise ValueError("estimator='factorised' needs discrete targets (target_embedding='onehot' or "
                              "'random_projection', or `num_classes`); for continuous actions use 'conditional'")  # fmt: skip
+        splits, diags, channels, losses, refined = [], [], [], [], []
+        for r in range(self.repeats):  # one split's seeds: tags from (fit, repeat); repeats=1 keeps the single fit's
+            splits.append(self._fit_split(ctx, base=(self._fits * self.repeats + r) * 16))
+            diags.append(self.diagnostics)
+            channels.append(self.channel_matrix)
+            losses.append(self.round_logloss)
+            refined.append(self.refined)
+        best_logr = torch.stack(splits).mean(0)
+        if self.repeats > 1:
+            self.diagnostics = {k: sum(d[k] for d in diags) / len(diags) for k in diags[0]}
+            self.diagnostics["disc/repeats"] = float(self.repeats)
+            self.round_logloss = [sum(x) / len(x) for x in zip(*losses)]
+            self.refined = refined[0]
+            if self.channel_matrix is not None:
+                self.channel_matrix = torch.stack([c for c in channels if c is not None]).mean(0)
+        if self.marginal_power > 0:
+            best_logr = best_logr + self.marginal_power * self._marginal_ratio.fit(ctx)
+            self.diagnostics |= self._marginal_ratio.diagnostics
+        self._fits += 1
+        return best_logr
+
+    def _fit_split(self, ctx: FitContext, base: int) -> Tensor:
+        """One cross-fitted fit (round 0, the refinement rounds, the round kept) on the fold split
+        and seeds of tag ``base``; sets :attr:`diagnostics`, :attr:`channel_matrix`,
+        :attr:`round_logloss` and :attr:`refined` to this split's."""
         folds = trusted_folds(ctx, self.folds)
         is_e = ctx.union.is_expert
         x0, _ = encoded_batch(ctx, torch.zeros(1, 1, dtype=torch.long))
-        base = self._fits * 16
         groups = 1 if self.channel else 2
         heads = FoldEnsemble(ctx, folds, groups, x0.shape[-1], self.hidden_sizes, ctx.num_classes, self.lr,
                               self.weight_decay, tag=base + 3)  # fmt: skip
@@ -240,10 +272,6 @@ class FactorisedClassifierRatio(RatioEstimator):
             self.diagnostics["disc/forward_refits"] = float(self.refined[:kept].count("forward"))
         else:
             self.diagnostics["disc/temperature_union"] = t_u
-        if self.marginal_power > 0:
-            best_logr = best_logr + self.marginal_power * self._marginal_ratio.fit(ctx)
-            self.diagnostics |= self._marginal_ratio.diagnostics
-        self._fits += 1
         return best_logr
 
     def _channel_ratio(self, ctx: FitContext, ens: FoldEnsemble,

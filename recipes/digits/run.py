@@ -84,6 +84,9 @@ class Config:
     """ISW-BC: how a round refits p_E: ``auto`` (round 1 tries both, the held-out union log-loss
     picks), ``weighted`` (the weighted union, low weights dropped) or ``forward`` (the whole union,
     its labels read through the noise channel)."""
+    repeats: int = 3
+    """ISW-BC: fold splits of the factorised estimator, their log-ratios averaged (repeated
+    cross-fitting; each costs one fit; 1: a single split)."""
     delta: float = 0.5
     """ISW-BC (default estimator): weights below this are dropped (the paper's δ)."""
     disc_steps: int = 300
@@ -194,7 +197,7 @@ def run_one(method: str, kind: str, rate: float, seed: int, cfg: Config, out: st
     # The library's default for labels, with this job's rounds; the paper's discriminator on pixels
     # (fitted once) or on the classifier's features (refitted every `refresh_every` epochs).
     est = FactorisedClassifierRatio(steps=cfg.estimator_steps, refine_steps=cfg.refine_steps, rounds=cfg.rounds,
-                                    refine=cfg.refine)  # fmt: skip
+                                    refine=cfg.refine, repeats=cfg.repeats)  # fmt: skip
     paper = PaperDiscriminator(steps=cfg.disc_steps, hidden_sizes=(cfg.disc_hidden, cfg.disc_hidden),
                                batch_size=cfg.batch_size,
                                optimizer_kwargs={"lr": cfg.disc_lr, "weight_decay": cfg.disc_weight_decay})  # fmt: skip
@@ -282,14 +285,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     same = {k: v for k, v in asdict(cfg).items() if k not in ("settings", "methods", "seeds")}
     cells = [Cell(f"{k}_{r}-{m}-s{seed}", f"{k}:{r} {m} seed {seed}",
                   (m, k, r, seed, cfg, str(out), opts.logger, opts.verbose, m == "iswbc" and seed == cfg.seeds[0]),
-                  {**{k_: v for k_, v in same.items() if m == "iswbc" or k_ != "refine"},
+                  {**{k_: v for k_, v in same.items() if m == "iswbc" or k_ not in ("refine", "repeats")},
                    "setting": f"{k}:{r}", "method": m, "seed": seed})
              for k, r in settings for seed in cfg.seeds for m in cfg.methods]  # fmt: skip
     with quiet_lightning(opts.verbose):
-        # ISW-BC runs finished before `refine` existed refined by weights only: not this default's.
+        # ISW-BC runs finished before `refine` existed refined by weights only, before `repeats` on one split.
         rows, _ = run_grid(cells, run_one, out, jobs=opts.jobs, progress=opts.progress, verbose=opts.verbose,
                            line=lambda r: f"accuracy {100 * float(r['accuracy']):.1f}%",  # type: ignore[arg-type]
-                           legacy={"refine": "weighted"})  # fmt: skip
+                           legacy={"refine": "weighted", "repeats": 1})  # fmt: skip
     write_csv(out / "results.csv", rows)
     table = summarize(rows, cfg)
     write_markdown(out / "results.md", table)
