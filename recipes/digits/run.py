@@ -60,9 +60,9 @@ class Config:
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     """Learners, a subset of bc, nbcu, iswbc, iswbc_paper, oracle."""
     seeds: list[int] = field(default_factory=lambda: [0])
-    """One run per (setting, method, seed); ``0-9`` is a range. One seed (about 3 minutes) shows every
-    method's ranking; the README's table takes ten (about 30 minutes): with three, it moved by more than
-    the differences it is read for (ISW-BC 94.5 on seeds 0-2 against 95.1 on all ten, symmetric 40%)."""
+    """One run per (setting, method, seed); ``0-9`` is a range. One seed (a few minutes) shows every
+    method's ranking; the README's table takes ten (100 runs, about 45 minutes of run time, half with
+    ``--jobs 2``): with three, its means moved by more than the differences they are read for."""
     n_trusted: int = 100
     """Clean trusted samples (the rest of the training split is supplementary)."""
     test_fraction: float = 0.3
@@ -304,5 +304,5 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     if pictures:
         print(f"the lowest-weight supplementary images (ISW-BC, seed {cfg.seeds[0]}): " + ", ".join(map(str, pictures)))
     if len(cfg.seeds) == 1:
-        print("one seed shows the ranking; the README's 10-seed table: --seeds 0-9 (about 30 minutes here)")
+        print("one seed shows the ranking; the README's 10-seed table: --seeds 0-9 (about 45 minutes here, half with --jobs 2)")
     return rows

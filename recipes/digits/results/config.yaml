@@ -28,6 +28,7 @@ estimator_steps: 500
 refine_steps: 1000
 rounds: 3
 refine: auto
+repeats: 3
 delta: 0.5
 disc_steps: 300
 disc_lr: 0.001
@@ -39,6 +40,6 @@ refresh_every: 10
 resample: false
 out: recipes/digits/results
 jobs: 2
-progress: false
+progress: true
 verbose: false
 logger: csv
