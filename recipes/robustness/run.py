@@ -140,7 +140,8 @@ class Config:
     control_estimators: list[str] = field(default_factory=lambda: ["auto", "paper", "crossfit", "conditional", "mixture"])
     control_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     control_trained: list[str] = field(default_factory=lambda: ["Hopper-v5:worse", "Walker2d-v5:worse",
-                                                                "MinAtar/breakout:full_replay"])
+                                                                "MinAtar/breakout:full_replay",
+                                                                "MinAtar/breakout:noisy_expert"])
     control_methods: list[str] = field(default_factory=lambda: list(CONTROL_METHODS))
     control_steps: int = 6000
     control_trained_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
