@@ -14,7 +14,7 @@ images), so it runs anywhere with no download:
 - metric: accuracy on a clean held-out test split; for ISW-BC also the effective sample
   size and the mean weight on clean vs corrupted supplementary samples.
 
-Run: ``python -m recipes.digits`` (one seed of both settings, about 3 minutes; ``--seeds 0-9``
+Run: ``python -m recipes.digits`` (one seed of both settings, about 4.5 minutes; ``--seeds 0-9``
 for the README's 10-seed table; ``--help`` for the options).
 """
 
