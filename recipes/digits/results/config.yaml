@@ -40,6 +40,6 @@ refresh_every: 10
 resample: false
 out: recipes/digits/results
 jobs: 2
-progress: true
+progress: false
 verbose: false
 logger: csv
